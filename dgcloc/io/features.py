@@ -1,0 +1,112 @@
+"""hloc-compatible ``features.h5``: one group per image name, plus a ``colors`` dataset.
+
+Layout per image (names containing ``/`` become nested groups, as in hloc):
+``keypoints`` (N, 2) float32 pixels, (0, 0) = centre of the top-left pixel; ``scores`` (N,);
+``image_size`` (2,) = (width, height); ``colors`` (N, 3) uint8 RGB;
+``descriptors`` (128, N) when kept; ``scales`` and ``oris`` (N,) for SIFT.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import DgclocError
+
+
+@dataclass
+class Features:
+    """Local features of one image."""
+
+    keypoints: np.ndarray  # (N, 2) float32
+    scores: np.ndarray  # (N,) float32
+    colors: np.ndarray  # (N, 3) uint8 RGB
+    image_size: tuple[int, int]  # (width, height)
+    descriptors: np.ndarray | None = None  # (N, 128) float32, row per keypoint in memory
+    scales: np.ndarray | None = None
+    oris: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+
+def list_h5_names(path: Path) -> list[str]:
+    """Image names in a features file (parents of its datasets, as hloc recovers them)."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    names: set[str] = set()
+    with open_h5(path, "r") as fd:
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                names.add(name.rsplit("/", 1)[0])
+
+        fd.visititems(visit)
+    return sorted(names)
+
+
+def open_h5(path: Path, mode: str) -> h5py.File:
+    try:
+        return h5py.File(path, mode, libver="latest")
+    except (OSError, ValueError) as err:
+        if mode == "r" and not Path(path).exists():
+            raise DgclocError("file not found", path) from None
+        raise DgclocError(f"cannot open HDF5 file ({err})", path) from None
+
+
+def write_features(fd: h5py.File, name: str, features: Features) -> None:
+    """Write (replacing) one image's group into an open file."""
+    if name in fd:
+        del fd[name]
+    grp = fd.create_group(name)
+    grp.create_dataset("keypoints", data=features.keypoints.astype(np.float32))
+    grp.create_dataset("scores", data=features.scores.astype(np.float32))
+    grp.create_dataset("colors", data=features.colors.astype(np.uint8))
+    grp.create_dataset("image_size", data=np.asarray(features.image_size, dtype=np.int64))
+    if features.descriptors is not None:
+        grp.create_dataset("descriptors", data=features.descriptors.T.astype(np.float32))
+    if features.scales is not None:
+        grp.create_dataset("scales", data=features.scales.astype(np.float32))
+    if features.oris is not None:
+        grp.create_dataset("oris", data=features.oris.astype(np.float32))
+
+
+def read_features(path: Path, name: str, with_descriptors: bool = True) -> Features:
+    with open_h5(path, "r") as fd:
+        return _read_group(fd, path, name, with_descriptors)
+
+
+def read_features_many(
+    path: Path, names: Iterable[str], with_descriptors: bool = True
+) -> dict[str, Features]:
+    with open_h5(path, "r") as fd:
+        return {name: _read_group(fd, path, name, with_descriptors) for name in names}
+
+
+def _read_group(fd: h5py.File, path: Path, name: str, with_descriptors: bool) -> Features:
+    if name not in fd or "keypoints" not in fd[name]:
+        raise DgclocError(f"image {name!r} is not in the features file", path)
+    grp = fd[name]
+    keypoints = grp["keypoints"][()].astype(np.float32)
+    n = len(keypoints)
+    if "colors" in grp:
+        colors = grp["colors"][()].astype(np.uint8)
+    else:
+        raise DgclocError(f"image {name!r} has no 'colors' (extract with dgcloc)", path)
+    descriptors = None
+    if with_descriptors and "descriptors" in grp:
+        descriptors = grp["descriptors"][()].T.astype(np.float32)
+    return Features(
+        keypoints=keypoints,
+        scores=grp["scores"][()].astype(np.float32) if "scores" in grp else np.ones(n, np.float32),
+        colors=colors,
+        image_size=tuple(int(v) for v in grp["image_size"][()]),
+        descriptors=descriptors,
+        scales=grp["scales"][()] if "scales" in grp else None,
+        oris=grp["oris"][()] if "oris" in grp else None,
+    )

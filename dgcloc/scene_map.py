@@ -1,0 +1,307 @@
+"""Stage 2 — the descriptor-free map: 3D points with colour, and the db images that see them.
+
+Read from a COLMAP model. Each database image's 3D points are tied to its *own* detected
+keypoints (spec §1.2): the points it observes are projected with its pose and camera
+(z > 0 kept) and matched to its keypoints by mutual nearest neighbour, without a distance
+threshold, so every matcher sees the same points and a db image contributes at most as
+many points as it has keypoints. No descriptor is stored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pycolmap
+from rich.progress import track
+from scipy.spatial import cKDTree
+
+from .errors import DgclocError
+from .geometry import Camera, Rigid3d
+from .io.atomic import atomic_path
+from .io.features import open_h5, read_features
+
+MAP_FORMAT = "dgcloc-map"
+MAP_VERSION = 1
+SIFT_DESCRIPTOR_BYTES = 128
+
+
+def _csr(lengths: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+
+
+@dataclass
+class SceneMap:
+    """Points (P), database images (I) and the image→point observations (O), as flat arrays.
+
+    ``track_*`` is the COLMAP track restricted to the database images (for covisibility
+    and leave-one-out); ``obs_*`` are the keypoint-aligned observations the matchers use.
+    """
+
+    point_ids: np.ndarray  # (P,) int64, COLMAP point3D ids
+    xyz: np.ndarray  # (P, 3) float64, world frame
+    rgb: np.ndarray  # (P, 3) uint8
+    track_offsets: np.ndarray  # (P+1,) int64
+    track_image: np.ndarray  # (T,) int64 index into images
+    image_names: list[str]
+    cameras: list[Camera]
+    cam_from_world_q: np.ndarray  # (I, 4) wxyz
+    cam_from_world_t: np.ndarray  # (I, 3)
+    obs_offsets: np.ndarray  # (I+1,) int64
+    obs_keypoint: np.ndarray  # (O,) int64 index into the image's keypoints
+    obs_point: np.ndarray  # (O,) int64 index into points
+    n_model_observations: int  # 2D observations in the source model (for the DB-map cost)
+
+    @property
+    def num_points(self) -> int:
+        return len(self.point_ids)
+
+    @property
+    def num_images(self) -> int:
+        return len(self.image_names)
+
+    def image_index(self, name: str) -> int:
+        try:
+            return self._name_to_index[name]
+        except AttributeError:
+            self._name_to_index = {n: i for i, n in enumerate(self.image_names)}
+            return self.image_index(name)
+        except KeyError:
+            raise DgclocError(f"image {name!r} is not a database image of the map") from None
+
+    def cam_from_world(self, index: int) -> Rigid3d:
+        return Rigid3d.from_quat_wxyz(self.cam_from_world_q[index], self.cam_from_world_t[index])
+
+    def observations(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(keypoint indices, point indices) of database image ``index``."""
+        lo, hi = self.obs_offsets[index], self.obs_offsets[index + 1]
+        return self.obs_keypoint[lo:hi], self.obs_point[lo:hi]
+
+    def covisibility(self) -> np.ndarray:
+        """(I, I) number of 3D points shared by each pair of database images."""
+        lengths = np.diff(self.track_offsets)
+        point_of_entry = np.repeat(np.arange(self.num_points), lengths)
+        incidence = np.zeros((self.num_images, self.num_points), dtype=np.float32)
+        incidence[self.track_image, point_of_entry] = 1.0
+        covis = incidence @ incidence.T
+        np.fill_diagonal(covis, 0)
+        return covis.astype(np.int64)
+
+    def without_images(self, names: Iterable[str], min_track_length: int = 2) -> SceneMap:
+        """The map as if built without ``names``: their observations removed, and points
+        seen by fewer than ``min_track_length`` remaining images dropped (leave-one-out)."""
+        drop = np.zeros(self.num_images, bool)
+        for name in names:
+            drop[self.image_index(name)] = True
+        keep_img = ~drop
+        new_img_index = np.cumsum(keep_img) - 1
+
+        lengths = np.diff(self.track_offsets)
+        entry_point = np.repeat(np.arange(self.num_points), lengths)
+        entry_keep = keep_img[self.track_image]
+        remaining = np.bincount(entry_point[entry_keep], minlength=self.num_points)
+        keep_pt = remaining >= min_track_length
+        new_pt_index = np.cumsum(keep_pt) - 1
+
+        entry_sel = entry_keep & keep_pt[entry_point]
+        obs_img = np.repeat(np.arange(self.num_images), np.diff(self.obs_offsets))
+        obs_sel = keep_img[obs_img] & keep_pt[self.obs_point]
+        return SceneMap(
+            point_ids=self.point_ids[keep_pt],
+            xyz=self.xyz[keep_pt],
+            rgb=self.rgb[keep_pt],
+            track_offsets=_csr(remaining[keep_pt]),
+            track_image=new_img_index[self.track_image[entry_sel]],
+            image_names=[n for n, k in zip(self.image_names, keep_img, strict=True) if k],
+            cameras=[c for c, k in zip(self.cameras, keep_img, strict=True) if k],
+            cam_from_world_q=self.cam_from_world_q[keep_img],
+            cam_from_world_t=self.cam_from_world_t[keep_img],
+            obs_offsets=_csr(np.bincount(obs_img[obs_sel], minlength=self.num_images)[keep_img]),
+            obs_keypoint=self.obs_keypoint[obs_sel],
+            obs_point=new_pt_index[self.obs_point[obs_sel]],
+            n_model_observations=int(entry_sel.sum()),
+        )
+
+    def info(self, path: Path | None = None) -> dict[str, float]:
+        """Counts and storage; a descriptor-based map would add 128 B per SIFT observation."""
+        stats = {
+            "points": self.num_points,
+            "database_images": self.num_images,
+            "observations_aligned": len(self.obs_point),
+            "model_observations": self.n_model_observations,
+            "mean_points_per_image": float(np.mean(np.diff(self.obs_offsets)))
+            if self.num_images
+            else 0.0,
+            "descriptor_map_mb": self.n_model_observations * SIFT_DESCRIPTOR_BYTES / 2**20,
+        }
+        if path is not None:
+            stats["file_mb"] = Path(path).stat().st_size / 2**20
+        stats["points_xyz_rgb_mb"] = self.num_points * (3 * 4 + 3) / 2**20
+        return stats
+
+    def save(self, path: Path) -> None:
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as fd:
+            fd.attrs["format"] = MAP_FORMAT
+            fd.attrs["version"] = MAP_VERSION
+            fd.attrs["n_model_observations"] = self.n_model_observations
+            pts = fd.create_group("points3D")
+            pts["ids"] = self.point_ids
+            pts["xyz"] = self.xyz
+            pts["rgb"] = self.rgb
+            pts["track_offsets"] = self.track_offsets
+            pts["track_image"] = self.track_image
+            img = fd.create_group("images")
+            img["names"] = np.array(self.image_names, dtype=h5py.string_dtype())
+            img["cameras"] = np.array(
+                [" ".join([c.model, str(c.width), str(c.height), *map(repr, c.params)])
+                 for c in self.cameras],
+                dtype=h5py.string_dtype(),
+            )
+            img["cam_from_world_qvec"] = self.cam_from_world_q
+            img["cam_from_world_tvec"] = self.cam_from_world_t
+            img["obs_offsets"] = self.obs_offsets
+            img["obs_keypoint"] = self.obs_keypoint
+            img["obs_point"] = self.obs_point
+
+    @classmethod
+    def load(cls, path: Path) -> SceneMap:
+        path = Path(path)
+        with open_h5(path, "r") as fd:
+            if fd.attrs.get("format") != MAP_FORMAT:
+                raise DgclocError("not a dgcloc map file (run `dgcloc map`)", path)
+            try:
+                pts, img = fd["points3D"], fd["images"]
+                cameras = []
+                for line in img["cameras"].asstr()[()]:
+                    model, w, h, *params = line.split()
+                    cameras.append(Camera(model, int(w), int(h), tuple(map(float, params))))
+                return cls(
+                    point_ids=pts["ids"][()],
+                    xyz=pts["xyz"][()],
+                    rgb=pts["rgb"][()],
+                    track_offsets=pts["track_offsets"][()],
+                    track_image=pts["track_image"][()],
+                    image_names=list(img["names"].asstr()[()]),
+                    cameras=cameras,
+                    cam_from_world_q=img["cam_from_world_qvec"][()],
+                    cam_from_world_t=img["cam_from_world_tvec"][()],
+                    obs_offsets=img["obs_offsets"][()],
+                    obs_keypoint=img["obs_keypoint"][()],
+                    obs_point=img["obs_point"][()],
+                    n_model_observations=int(fd.attrs["n_model_observations"]),
+                )
+            except (KeyError, ValueError) as err:
+                raise DgclocError(f"corrupt map file ({err})", path) from None
+
+
+def read_model(model_dir: Path) -> pycolmap.Reconstruction:
+    """A COLMAP model (binary or text) that has registered images and 3D points."""
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise DgclocError("COLMAP model folder not found", model_dir)
+    if not any((model_dir / f"images.{ext}").exists() for ext in ("bin", "txt")):
+        raise DgclocError("no COLMAP model here (expected images.bin or images.txt)", model_dir)
+    try:
+        rec = pycolmap.Reconstruction(model_dir)
+    except Exception as err:  # pycolmap raises plain RuntimeError/ValueError on bad files
+        raise DgclocError(f"cannot read COLMAP model ({err})", model_dir) from None
+    if rec.num_points3D() == 0:
+        raise DgclocError("COLMAP model has no 3D points", model_dir)
+    if rec.num_reg_images() == 0:
+        raise DgclocError("COLMAP model has no registered images", model_dir)
+    return rec
+
+
+def mutual_nearest_neighbours(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) where a[i] and b[j] are each other's nearest neighbour."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    _, a_to_b = cKDTree(b).query(a)
+    _, b_to_a = cKDTree(a).query(b)
+    i = np.flatnonzero(b_to_a[a_to_b] == np.arange(len(a)))
+    return i.astype(np.int64), a_to_b[i].astype(np.int64)
+
+
+def build_map(
+    rec: pycolmap.Reconstruction,
+    feature_path: Path,
+    exclude: Iterable[str] = (),
+    progress: bool = True,
+) -> SceneMap:
+    """Build the descriptor-free map from a model and the db images' extracted keypoints.
+
+    ``exclude`` removes images (e.g. held-out queries) before anything is built.
+    """
+    exclude = set(exclude)
+    images = sorted(
+        (im for im in rec.images.values() if im.has_pose and im.name not in exclude),
+        key=lambda im: im.name,
+    )
+    if not images:
+        raise DgclocError("no registered database image left in the model")
+    image_index = {im.image_id: i for i, im in enumerate(images)}
+    point_ids = np.array(sorted(rec.points3D.keys()), dtype=np.int64)
+    point_index = {pid: i for i, pid in enumerate(point_ids)}
+
+    track_lengths, track_image = [], []
+    for pid in point_ids:
+        imgs = sorted({image_index[e.image_id] for e in rec.points3D[pid].track.elements
+                       if e.image_id in image_index})
+        track_lengths.append(len(imgs))
+        track_image.extend(imgs)
+
+    xyz = np.array([rec.points3D[p].xyz for p in point_ids], dtype=np.float64)
+    rgb = np.array([rec.points3D[p].color for p in point_ids], dtype=np.uint8)
+
+    cameras, qvecs, tvecs, obs_counts, obs_kp, obs_pt = [], [], [], [], [], []
+    for im in track(images, description="map", disable=not progress):
+        camera = Camera.from_pycolmap(rec.cameras[im.camera_id])
+        cam_from_world = Rigid3d.from_pycolmap(im.cam_from_world())
+        observed = np.array(
+            sorted({point_index[p.point3D_id] for p in im.points2D if p.has_point3D()}),
+            dtype=np.int64,
+        )
+        keypoints = read_features(feature_path, im.name, with_descriptors=False).keypoints
+        points_cam = cam_from_world.transform(xyz[observed])
+        in_front = points_cam[:, 2] > 0
+        observed, points_cam = observed[in_front], points_cam[in_front]
+        kp_idx, obs_idx = mutual_nearest_neighbours(keypoints, camera.project(points_cam))
+        cameras.append(camera)
+        qvecs.append(cam_from_world.quat_wxyz)
+        tvecs.append(cam_from_world.translation)
+        obs_counts.append(len(kp_idx))
+        obs_kp.append(kp_idx)
+        obs_pt.append(observed[obs_idx])
+
+    scene_map = SceneMap(
+        point_ids=point_ids,
+        xyz=xyz,
+        rgb=rgb,
+        track_offsets=_csr(np.array(track_lengths)),
+        track_image=np.array(track_image, dtype=np.int64),
+        image_names=[im.name for im in images],
+        cameras=cameras,
+        cam_from_world_q=np.array(qvecs),
+        cam_from_world_t=np.array(tvecs),
+        obs_offsets=_csr(np.array(obs_counts)),
+        obs_keypoint=np.concatenate(obs_kp),
+        obs_point=np.concatenate(obs_pt),
+        n_model_observations=int(sum(track_lengths)),
+    )
+    # Points no remaining db image sees (all observers excluded) are of no use.
+    return scene_map.without_images([], min_track_length=1)
+
+
+def main(
+    model_dir: Path,
+    feature_path: Path,
+    map_path: Path,
+    exclude: Iterable[str] = (),
+    progress: bool = True,
+) -> SceneMap:
+    scene_map = build_map(read_model(model_dir), feature_path, exclude, progress)
+    scene_map.save(map_path)
+    return scene_map
