@@ -5,7 +5,9 @@ reference (``SIFT_create``). Keypoints are de-duplicated (OpenCV emits one keypo
 orientation at the same location) and, as the reference loader does with ``np.unique``,
 sorted lexicographically by (x, y); the matcher's k-means seeding depends on that order.
 Colour = RGB of the nearest pixel (coordinates rounded), which the reference leaves
-unspecified (spec §1.3, §8.1).
+unspecified (spec §1.3, §8.1). OpenCV's precise upscaling is on, so keypoints follow
+hloc's convention ((0, 0) = centre of the top-left pixel) without the +0.25 px bias of
+OpenCV's default first octave.
 """
 
 from __future__ import annotations
@@ -67,6 +69,8 @@ def extract_sift(image_rgb: np.ndarray, conf: ExtractConfig) -> Features:
         contrastThreshold=conf.contrast_threshold,
         edgeThreshold=conf.edge_threshold,
         sigma=conf.sigma,
+        # Without it OpenCV's 2x upsampled first octave shifts every keypoint by +0.25 px.
+        enable_precise_upscale=True,
     )
     cv_kps, desc = sift.detectAndCompute(gray, None)
     h, w = gray.shape

@@ -53,6 +53,7 @@ class SceneMap:
     obs_offsets: np.ndarray  # (I+1,) int64
     obs_keypoint: np.ndarray  # (O,) int64 index into the image's keypoints
     obs_point: np.ndarray  # (O,) int64 index into points
+    obs_align_error: np.ndarray  # (O,) float32 px between keypoint and projected point
     n_model_observations: int  # 2D observations in the source model (for the DB-map cost)
 
     @property
@@ -122,6 +123,7 @@ class SceneMap:
             obs_offsets=_csr(np.bincount(obs_img[obs_sel], minlength=self.num_images)[keep_img]),
             obs_keypoint=self.obs_keypoint[obs_sel],
             obs_point=new_pt_index[self.obs_point[obs_sel]],
+            obs_align_error=self.obs_align_error[obs_sel],
             n_model_observations=int(entry_sel.sum()),
         )
 
@@ -134,6 +136,9 @@ class SceneMap:
             "model_observations": self.n_model_observations,
             "mean_points_per_image": float(np.mean(np.diff(self.obs_offsets)))
             if self.num_images
+            else 0.0,
+            "median_align_error_px": float(np.median(self.obs_align_error))
+            if len(self.obs_align_error)
             else 0.0,
             "descriptor_map_mb": self.n_model_observations * SIFT_DESCRIPTOR_BYTES / 2**20,
         }
@@ -165,6 +170,7 @@ class SceneMap:
             img["obs_offsets"] = self.obs_offsets
             img["obs_keypoint"] = self.obs_keypoint
             img["obs_point"] = self.obs_point
+            img["obs_align_error"] = self.obs_align_error
 
     @classmethod
     def load(cls, path: Path) -> SceneMap:
@@ -191,6 +197,7 @@ class SceneMap:
                     obs_offsets=img["obs_offsets"][()],
                     obs_keypoint=img["obs_keypoint"][()],
                     obs_point=img["obs_point"][()],
+                    obs_align_error=img["obs_align_error"][()],
                     n_model_observations=int(fd.attrs["n_model_observations"]),
                 )
             except (KeyError, ValueError) as err:
@@ -230,10 +237,14 @@ def build_map(
     feature_path: Path,
     exclude: Iterable[str] = (),
     progress: bool = True,
+    max_align_px: float | None = None,
 ) -> SceneMap:
     """Build the descriptor-free map from a model and the db images' extracted keypoints.
 
     ``exclude`` removes images (e.g. held-out queries) before anything is built.
+    ``max_align_px`` drops keypoint-point pairs further apart than this; the reference
+    uses no threshold (None), so a point may be tied to a keypoint a few pixels away when
+    the model was built from other features.
     """
     exclude = set(exclude)
     images = sorted(
@@ -256,7 +267,7 @@ def build_map(
     xyz = np.array([rec.points3D[p].xyz for p in point_ids], dtype=np.float64)
     rgb = np.array([rec.points3D[p].color for p in point_ids], dtype=np.uint8)
 
-    cameras, qvecs, tvecs, obs_counts, obs_kp, obs_pt = [], [], [], [], [], []
+    cameras, qvecs, tvecs, obs_counts, obs_kp, obs_pt, obs_err = [], [], [], [], [], [], []
     for im in track(images, description="map", disable=not progress):
         camera = Camera.from_pycolmap(rec.cameras[im.camera_id])
         cam_from_world = Rigid3d.from_pycolmap(im.cam_from_world())
@@ -268,13 +279,19 @@ def build_map(
         points_cam = cam_from_world.transform(xyz[observed])
         in_front = points_cam[:, 2] > 0
         observed, points_cam = observed[in_front], points_cam[in_front]
-        kp_idx, obs_idx = mutual_nearest_neighbours(keypoints, camera.project(points_cam))
+        projected = camera.project(points_cam)
+        kp_idx, obs_idx = mutual_nearest_neighbours(keypoints, projected)
+        error = np.linalg.norm(keypoints[kp_idx] - projected[obs_idx], axis=1)
+        if max_align_px is not None:
+            close = error <= max_align_px
+            kp_idx, obs_idx, error = kp_idx[close], obs_idx[close], error[close]
         cameras.append(camera)
         qvecs.append(cam_from_world.quat_wxyz)
         tvecs.append(cam_from_world.translation)
         obs_counts.append(len(kp_idx))
         obs_kp.append(kp_idx)
         obs_pt.append(observed[obs_idx])
+        obs_err.append(error.astype(np.float32))
 
     scene_map = SceneMap(
         point_ids=point_ids,
@@ -289,6 +306,7 @@ def build_map(
         obs_offsets=_csr(np.array(obs_counts)),
         obs_keypoint=np.concatenate(obs_kp),
         obs_point=np.concatenate(obs_pt),
+        obs_align_error=np.concatenate(obs_err),
         n_model_observations=int(sum(track_lengths)),
     )
     # Points no remaining db image sees (all observers excluded) are of no use.
@@ -301,7 +319,8 @@ def main(
     map_path: Path,
     exclude: Iterable[str] = (),
     progress: bool = True,
+    max_align_px: float | None = None,
 ) -> SceneMap:
-    scene_map = build_map(read_model(model_dir), feature_path, exclude, progress)
+    scene_map = build_map(read_model(model_dir), feature_path, exclude, progress, max_align_px)
     scene_map.save(map_path)
     return scene_map

@@ -1,0 +1,325 @@
+"""``dgcloc`` command line: a thin layer over the library, one subcommand per stage."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from .errors import DgclocError
+
+app = typer.Typer(
+    help="Descriptor-free 2D-3D matching (DGC-GNN) and visual localization on a CPU.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+
+Workdir = Annotated[Path, typer.Option(help="Folder for outputs (created if missing).")]
+Images = Annotated[Path, typer.Option(help="Image root; names are relative to it.")]
+Sfm = Annotated[Path, typer.Option(help="COLMAP model (binary or text) of the database images.")]
+
+
+def _out(path: Path | None, workdir: Path | None, default: str) -> Path:
+    if path is not None:
+        return path
+    if workdir is None:
+        raise DgclocError(f"give --output or --workdir (where {default} goes)")
+    return workdir / default
+
+
+def _names(path: Path | None) -> list[str] | None:
+    if path is None:
+        return None
+    from .io.text import _lines
+
+    return [tokens[0] for _, tokens in _lines(path)]
+
+
+@app.command()
+def extract(
+    images: Images,
+    workdir: Workdir | None = None,
+    output: Annotated[Path | None, typer.Option(help="features.h5 to write.")] = None,
+    image_list: Annotated[
+        Path | None, typer.Option(help="Only these images (first column of each line).")
+    ] = None,
+    max_keypoints: Annotated[int, typer.Option(help="Keep the strongest N keypoints.")] = 1024,
+    descriptors: Annotated[
+        bool, typer.Option(help="Store SIFT descriptors (retrieval and sift-nn need them).")
+    ] = True,
+    overwrite: Annotated[bool, typer.Option(help="Re-extract images already in the file.")] = False,
+):
+    """SIFT keypoints (OpenCV) with the RGB colour at each, into an hloc features.h5."""
+    from . import features
+
+    conf = features.ExtractConfig(max_keypoints=max_keypoints, keep_descriptors=descriptors)
+    path = features.main(images, _out(output, workdir, "features.h5"), _names(image_list), conf,
+                         overwrite)
+    console.print(f"features: {path}")
+
+
+@app.command("map")
+def map_(
+    sfm: Annotated[Path | None, typer.Option(help="COLMAP model of the database images.")] = None,
+    features: Annotated[Path | None, typer.Option(help="features.h5 of the db images.")] = None,
+    workdir: Workdir | None = None,
+    output: Annotated[Path | None, typer.Option(help="map.h5 to write.")] = None,
+    holdout: Annotated[
+        list[str] | None,
+        typer.Option(help="Leave this image out of the map and write it as a query "
+                          "(queries.txt + gt_poses.txt in --workdir). Repeatable."),
+    ] = None,
+    info: Annotated[
+        Path | None, typer.Option(help="Print counts and storage of an existing map.h5.")
+    ] = None,
+):
+    """Descriptor-free map: 3D points with colour, tied to each db image's keypoints."""
+    from . import scene_map
+
+    if info is not None:
+        _print_map_info(scene_map.SceneMap.load(info), info)
+        return
+    if sfm is None:
+        raise DgclocError("give --sfm MODEL_DIR (or --info MAP)")
+    feature_path = features or _out(None, workdir, "features.h5")
+    path = _out(output, workdir, "map.h5")
+    holdout = holdout or []
+    smap = scene_map.main(sfm, feature_path, path, exclude=holdout)
+    if holdout:
+        from .io.text import write_poses, write_query_list
+        from .pipeline import holdout_queries
+
+        cams, gt = holdout_queries(sfm, holdout)
+        base = workdir or path.parent
+        write_query_list(base / "queries.txt", cams)
+        write_poses(base / "gt_poses.txt", gt)
+        console.print(f"held out: {', '.join(holdout)} → {base / 'queries.txt'}, "
+                      f"{base / 'gt_poses.txt'}")
+    _print_map_info(smap, path)
+
+
+def _print_map_info(smap, path: Path) -> None:
+    info = smap.info(path)
+    console.print(f"map: {path}")
+    console.print(
+        f"  {info['points']} points, {info['database_images']} database images, "
+        f"{info['observations_aligned']} keypoint-aligned observations "
+        f"({info['mean_points_per_image']:.0f} per image)"
+    )
+    console.print(
+        f"  storage: {info['file_mb']:.2f} MB on disk (points xyz+rgb "
+        f"{info['points_xyz_rgb_mb']:.2f} MB); a descriptor-based map would add "
+        f"{info['descriptor_map_mb']:.2f} MB ({info['model_observations']} SIFT observations "
+        "x 128 B)"
+    )
+
+
+@app.command()
+def pairs(
+    output: Annotated[Path | None, typer.Option(help="Pair file to write.")] = None,
+    workdir: Workdir | None = None,
+    map_path: Annotated[Path | None, typer.Option("--map", help="map.h5")] = None,
+    features: Annotated[Path | None, typer.Option(help="features.h5 (for retrieval).")] = None,
+    queries: Annotated[
+        Path | None, typer.Option(help="Query list: retrieve db images for these queries.")
+    ] = None,
+    topk: Annotated[int, typer.Option(help="Pairs per image.")] = 10,
+):
+    """Pairs: covisibility between db images, or VLAD retrieval for --queries."""
+    from . import pairs as pairs_stage
+    from .io.text import read_query_list
+    from .scene_map import SceneMap
+
+    smap = SceneMap.load(map_path or _out(None, workdir, "map.h5"))
+    if queries is None:
+        retrieval = pairs_stage.covisibility_pairs(smap, topk)
+        path = _out(output, workdir, f"pairs-db-covis{topk}.txt")
+    else:
+        feature_path = features or _out(None, workdir, "features.h5")
+        names = list(read_query_list(queries))
+        retrieval = pairs_stage.retrieval_pairs(feature_path, names, smap.image_names, topk)
+        path = _out(output, workdir, "pairs-query.txt")
+    pairs_stage.main(path, retrieval)
+    console.print(f"pairs: {path} ({sum(map(len, retrieval.values()))} pairs)")
+
+
+@app.command()
+def match(
+    queries: Annotated[Path, typer.Option(help="Query list with intrinsics.")],
+    workdir: Workdir | None = None,
+    features: Annotated[Path | None, typer.Option(help="features.h5")] = None,
+    map_path: Annotated[Path | None, typer.Option("--map", help="map.h5")] = None,
+    pairs_path: Annotated[Path | None, typer.Option("--pairs", help="Retrieval pairs.")] = None,
+    output: Annotated[Path | None, typer.Option(help="Matches file to write.")] = None,
+    matcher: Annotated[str, typer.Option(help="Matcher name (see `dgcloc matchers`).")] = (
+        "sift-nn"
+    ),
+    topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+):
+    """2D-3D matches of each query against the points of its top-k db images."""
+    from . import match as match_stage
+    from .io.text import read_pairs, read_query_list
+
+    path = _out(output, workdir, f"matches-{matcher}.h5")
+    match_stage.main(
+        features or _out(None, workdir, "features.h5"),
+        map_path or _out(None, workdir, "map.h5"),
+        read_pairs(pairs_path or _out(None, workdir, "pairs-query.txt")),
+        read_query_list(queries), path, matcher, topk,
+    )
+    console.print(f"matches: {path}")
+
+
+@app.command()
+def localize(
+    workdir: Workdir,
+    images: Annotated[Path | None, typer.Option(help="Image root (whole run).")] = None,
+    sfm: Annotated[Path | None, typer.Option(help="COLMAP model (whole run).")] = None,
+    queries: Annotated[Path | None, typer.Option(help="Query list with intrinsics.")] = None,
+    holdout: Annotated[
+        list[str] | None, typer.Option(help="Hold this model image out as a query. Repeatable.")
+    ] = None,
+    pairs_path: Annotated[Path | None, typer.Option("--pairs", help="Given pair file.")] = None,
+    gt: Annotated[Path | None, typer.Option(help="Ground-truth poses (hloc format).")] = None,
+    matches: Annotated[
+        Path | None, typer.Option(help="Only run PnP on this matches file (stage mode).")
+    ] = None,
+    matcher: Annotated[str, typer.Option(help="Matcher name.")] = "sift-nn",
+    topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+    solver: Annotated[str, typer.Option(help="opencv | pycolmap")] = "opencv",
+    method: Annotated[str, typer.Option(help="ap3p | p3p (opencv)")] = "ap3p",
+    threshold: Annotated[float, typer.Option(help="RANSAC threshold in pixels.")] = 12.0,
+    iterations: Annotated[int, typer.Option(help="RANSAC iterations.")] = 10_000,
+    confidence: Annotated[float, typer.Option(help="RANSAC confidence.")] = 0.9999,
+    seed: Annotated[int, typer.Option(help="RANSAC seed (reproducible poses).")] = 0,
+    units: Annotated[str, typer.Option(help="Units of the scene, for reports.")] = "scene units",
+):
+    """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run."""
+    from .localize import PnPConfig
+
+    pnp = PnPConfig(solver=solver, method=method, max_error_px=threshold,
+                    iterations=iterations, confidence=confidence, seed=seed)
+    if matches is not None:
+        _localize_stage(workdir, matches, queries, pnp, gt, units)
+        return
+    if images is None or sfm is None:
+        raise DgclocError("a whole run needs --images and --sfm (or give --matches)")
+    from .pipeline import RunConfig, run
+
+    out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
+              RunConfig(matcher=matcher, topk=topk, pnp=pnp, units=units), console=console)
+    n_ok = sum(r.success for r in out.results)
+    console.print(f"localized {n_ok} / {len(out.results)} queries → {out.poses}")
+    console.print(f"report: {out.report}")
+
+
+def _localize_stage(workdir, matches, queries, pnp, gt, units):
+    from .evaluation import evaluate_poses
+    from .io.text import read_poses, read_query_list
+    from .pipeline import localize_all, write_pose_outputs
+    from .report import print_report, write_report
+    from .scene_map import SceneMap
+
+    if queries is None:
+        raise DgclocError("give --queries with --matches")
+    cams = read_query_list(queries)
+    smap = SceneMap.load(workdir / "map.h5")
+    results = localize_all(workdir / "features.h5", smap, matches, cams, pnp)
+    poses, _ = write_pose_outputs(workdir, results, pnp)
+    console.print(f"localized {sum(r.success for r in results)} / {len(results)} → {poses}")
+    if gt is not None:
+        ev = evaluate_poses({r.name: r.cam_from_world for r in results}, read_poses(gt),
+                            list(cams))
+        write_report(ev, workdir, title="dgcloc localize", units=units)
+        print_report(ev, title="dgcloc localize", units=units, console=console)
+
+
+@app.command()
+def report(
+    poses: Annotated[Path, typer.Option(help="Estimated poses (hloc results format).")],
+    gt: Annotated[Path, typer.Option(help="Ground-truth poses (hloc results format).")],
+    output: Annotated[Path, typer.Option(help="Folder for report.json/.md/.png.")],
+    queries: Annotated[
+        Path | None, typer.Option(help="Evaluate these queries (default: all in --gt).")
+    ] = None,
+    units: Annotated[str, typer.Option(help="Units of the scene.")] = "scene units",
+    threshold: Annotated[
+        list[str] | None,
+        typer.Option(help="Recall threshold 'T,R' (translation in scene units, degrees). "
+                          "Repeatable; default 0.05,5 0.25,2 0.5,5 5,10."),
+    ] = None,
+    title: Annotated[str, typer.Option(help="Report title.")] = "dgcloc report",
+    log: Annotated[
+        Path | None, typer.Option(help="poses_log.json, for per-stage timings.")
+    ] = None,
+):
+    """Errors under both protocols (hloc and GoMatch/DGC-GNN), recall, tables and plots."""
+    from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
+    from .io.text import read_poses
+    from .report import print_report, write_report
+
+    thresholds = DEFAULT_THRESHOLDS
+    if threshold:
+        try:
+            thresholds = tuple(tuple(float(v) for v in s.split(",")) for s in threshold)
+            if any(len(t) != 2 for t in thresholds):
+                raise ValueError
+        except ValueError:
+            raise DgclocError(f"thresholds must look like 0.25,2; got {threshold}") from None
+    timings = None
+    if log is not None:
+        records = json.loads(Path(log).read_text())["queries"]
+        timings = {"localize": sum(r["time_s"] for r in records)}
+    ev = evaluate_poses(read_poses(poses), read_poses(gt), _names(queries), thresholds)
+    paths = write_report(ev, output, title=title, units=units, timings=timings)
+    print_report(ev, title=title, units=units, console=console, timings=timings)
+    console.print(f"report: {paths['md']}")
+
+
+@app.command()
+def demo(
+    workdir: Workdir = Path("outputs/demo"),
+    matcher: Annotated[
+        list[str] | None, typer.Option(help="Matchers to compare (default: sift-nn).")
+    ] = None,
+    topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+):
+    """Run everything on the bundled Sacré-Cœur photos, leave-one-out, and report."""
+    from . import demo as demo_module
+
+    demo_module.main(workdir, matcher or ["sift-nn"], topk, console=console)
+
+
+@app.command("matchers")
+def list_matchers():
+    """List the available matchers."""
+    from . import matchers
+
+    for name in matchers.available():
+        console.print(name)
+
+
+def main() -> None:
+    """Console entry point: user errors become one line on stderr and exit code 1."""
+    try:
+        app()
+    except DgclocError as err:
+        Console(stderr=True).print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except OSError as err:
+        where = f"{err.filename}: " if err.filename else ""
+        Console(stderr=True).print(f"[bold red]error:[/] {where}{err.strerror or err}",
+                                   highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+import cv2
+import numpy as np
+import pytest
+
+from dgcloc import features
+from dgcloc.errors import DgclocError
+from dgcloc.io.features import list_h5_names, read_features
+
+
+def blob_image(centres, size=(160, 120), sigma=3.0):
+    """Dark Gaussian blobs on white; pixel (row r, col c) has its centre at (x=c, y=r)."""
+    w, h = size
+    cols, rows = np.meshgrid(np.arange(w), np.arange(h))
+    img = np.zeros((h, w))
+    for x0, y0 in centres:
+        img += np.exp(-((cols - x0) ** 2 + (rows - y0) ** 2) / (2 * sigma**2))
+    return (255 * (1 - np.clip(img, 0, 1))).astype(np.uint8)
+
+
+def test_keypoint_pixel_convention_is_hloc():
+    """(0, 0) is the centre of the top-left pixel: a blob centred at (x0, y0) is found there."""
+    centres = [(40.3, 25.7), (110.0, 80.5)]
+    gray = blob_image(centres)
+    feats = features.extract_sift(np.repeat(gray[..., None], 3, axis=2), features.ExtractConfig())
+    for x0, y0 in centres:
+        d = np.linalg.norm(feats.keypoints - [x0, y0], axis=1)
+        assert d.min() < 0.1
+
+
+def test_colour_is_nearest_pixel_rgb():
+    img = np.zeros((10, 10, 3), np.uint8)
+    img[2, 7] = (200, 10, 30)  # row 2, column 7 -> x = 7, y = 2
+    kps = np.array([[7.2, 1.8], [6.6, 2.4]], np.float32)
+    np.testing.assert_array_equal(features.sample_colors(img, kps), [[200, 10, 30]] * 2)
+
+
+def test_extract_file_dedup_order_and_cap(tmp_path):
+    # A real photo from the bundled demo set.
+    src = features.list_images(_demo_dir())[0]
+    conf = features.ExtractConfig(max_keypoints=300)
+    f = features.extract_image(_demo_dir() / src, conf)
+    assert len(f) == 300
+    assert len(np.unique(f.keypoints, axis=0)) == len(f)  # de-duplicated
+    order = np.lexsort((f.keypoints[:, 1], f.keypoints[:, 0]))
+    np.testing.assert_array_equal(order, np.arange(len(f)))  # lexicographic (x, y)
+    assert f.descriptors.shape == (300, 128) and f.colors.dtype == np.uint8
+    # The kept keypoints are the strongest ones.
+    full = features.extract_image(_demo_dir() / src, features.ExtractConfig(max_keypoints=10**6))
+    assert f.scores.min() >= np.sort(full.scores)[-300] - 1e-9
+    # RGB, not BGR: colours equal the image sampled in RGB order.
+    rgb = cv2.cvtColor(cv2.imread(str(_demo_dir() / src)), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(f.colors, features.sample_colors(rgb, f.keypoints))
+
+
+def _demo_dir():
+    from dgcloc.demo import DEMO_IMAGES
+
+    return DEMO_IMAGES
+
+
+def test_main_skips_existing_unless_overwrite(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in ("a.png", "sub/b.png"):
+        (images / name).parent.mkdir(exist_ok=True, parents=True)
+        cv2.imwrite(str(images / name), blob_image([(40, 30), (100, 70), (70, 90)]))
+    out = tmp_path / "features.h5"
+    features.main(images, out, progress=False)
+    assert list_h5_names(out) == ["a.png", "sub/b.png"]
+    before = out.stat().st_mtime_ns
+    features.main(images, out, progress=False)
+    assert out.stat().st_mtime_ns == before  # nothing to do
+    features.main(images, out, progress=False, overwrite=True,
+                  conf=features.ExtractConfig(keep_descriptors=False))
+    assert read_features(out, "a.png").descriptors is None
+
+
+@pytest.mark.parametrize(
+    "make, msg",
+    [
+        (lambda p: None, "image not found"),
+        (lambda p: p.write_bytes(b""), "cannot read image"),
+        (lambda p: p.write_bytes(b"\x89PNG\r\n\x1a\n garbage"), "cannot read image"),
+        (lambda p: cv2.imwrite(str(p), np.full((50, 60), 128, np.uint8)), "no keypoints"),
+    ],
+    ids=["missing", "empty", "truncated", "no-keypoints"],
+)
+def test_bad_images_fail_clearly_and_leave_no_output(tmp_path, make, msg):
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "good.png"), blob_image([(40, 30), (100, 70)]))
+    make(images / "bad.png")
+    out = tmp_path / "features.h5"
+    with pytest.raises(DgclocError, match=msg) as err:
+        features.main(images, out, names=["good.png", "bad.png"], progress=False)
+    assert "bad.png" in str(err.value)
+    assert not out.exists() and not list(tmp_path.glob(".features.h5.*"))

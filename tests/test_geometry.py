@@ -1,0 +1,93 @@
+import numpy as np
+import pycolmap
+import pytest
+
+from dgcloc.geometry import (
+    Camera,
+    Rigid3d,
+    camera_center,
+    quat_wxyz_to_rotmat,
+    rotation_angle_deg,
+    rotmat_to_quat_wxyz,
+)
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    return quat_wxyz_to_rotmat(q / np.linalg.norm(q))
+
+
+def test_quaternion_round_trip(rng):
+    for _ in range(50):
+        R = random_rotation(rng)
+        q = rotmat_to_quat_wxyz(R)
+        assert q[0] >= 0 and np.isclose(np.linalg.norm(q), 1)
+        np.testing.assert_allclose(quat_wxyz_to_rotmat(q), R, atol=1e-12)
+
+
+def test_quaternion_order_is_wxyz_and_matches_pycolmap():
+    # 90° about z: w = cos45°, z = sin45°.
+    q_wxyz = np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])
+    R = quat_wxyz_to_rotmat(q_wxyz)
+    np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    pose = Rigid3d.from_quat_wxyz(q_wxyz, [1, 2, 3])
+    pc = pose.to_pycolmap()
+    np.testing.assert_allclose(pc.rotation.quat, [0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+    np.testing.assert_allclose(pc.rotation.matrix(), R, atol=1e-12)
+    back = Rigid3d.from_pycolmap(pc)
+    np.testing.assert_allclose(back.rotation, R, atol=1e-12)
+
+
+def test_cam_from_world_direction_and_centre(rng):
+    cam_from_world = Rigid3d(random_rotation(rng), rng.normal(size=3))
+    centre = camera_center(cam_from_world)
+    # The camera centre maps to the camera origin.
+    np.testing.assert_allclose(cam_from_world.transform(centre), 0, atol=1e-12)
+    world_from_cam = cam_from_world.inverse()
+    np.testing.assert_allclose(world_from_cam.translation, centre, atol=1e-12)
+    ident = cam_from_world * world_from_cam
+    np.testing.assert_allclose(ident.rotation, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(ident.translation, 0, atol=1e-12)
+    # Same convention as pycolmap's Rigid3d.
+    x = rng.normal(size=3)
+    np.testing.assert_allclose(
+        cam_from_world.to_pycolmap() * x, cam_from_world.transform(x), atol=1e-12
+    )
+
+
+def test_rotation_angle():
+    a = Rigid3d()
+    b = Rigid3d.from_quat_wxyz([np.cos(np.radians(5)), 0, np.sin(np.radians(5)), 0], [0, 0, 0])
+    assert rotation_angle_deg(a, b) == pytest.approx(10.0)
+
+
+def test_camera_pixel_convention_and_distortion(rng):
+    cam = Camera("SIMPLE_RADIAL", 640, 480, (500.0, 320.0, 240.0, 0.05))
+    # A point on the optical axis lands on the principal point; in hloc's convention (centre
+    # of the top-left pixel = (0, 0)) that is cx - 0.5.
+    np.testing.assert_allclose(cam.project(np.array([[0, 0, 1.0]])), [[319.5, 239.5]])
+    pts = np.c_[rng.uniform(-0.5, 0.5, (20, 2)), np.ones(20)]
+    pix = cam.project(pts * rng.uniform(1, 5, (20, 1)))
+    np.testing.assert_allclose(cam.bearings(pix), pts[:, :2], atol=1e-9)
+    # Distortion is undone: ignoring it would be off by far more.
+    naive = (pix + 0.5 - [320, 240]) / 500
+    assert np.abs(naive - pts[:, :2]).max() > 1e-3
+
+
+@pytest.mark.parametrize(
+    "model, params, msg",
+    [
+        ("PINHOLE", (500, 500, 320, float("nan")), "non-finite"),
+        ("PINHOLE", (500, 320, 240), "takes 4 parameters"),
+        ("NOT_A_MODEL", (1, 2, 3), "unknown camera model"),
+    ],
+)
+def test_camera_rejects_bad_intrinsics(model, params, msg):
+    with pytest.raises(ValueError, match=msg):
+        Camera(model, 640, 480, params)
+
+
+def test_camera_round_trip_pycolmap():
+    cam = Camera("OPENCV", 100, 80, (90, 91, 50, 40, 0.01, -0.02, 0.001, 0.002))
+    assert Camera.from_pycolmap(cam.to_pycolmap()) == cam
+    assert isinstance(cam.to_pycolmap(), pycolmap.Camera)
