@@ -78,6 +78,10 @@ def map_(
     info: Annotated[
         Path | None, typer.Option(help="Print counts and storage of an existing map.h5.")
     ] = None,
+    max_align_px: Annotated[
+        float | None,
+        typer.Option(help="Drop keypoint-point ties further apart (px); the reference has none."),
+    ] = None,
 ):
     """Descriptor-free map: 3D points with colour, tied to each db image's keypoints."""
     from . import scene_map
@@ -90,7 +94,7 @@ def map_(
     feature_path = features or _out(None, workdir, "features.h5")
     path = _out(output, workdir, "map.h5")
     holdout = holdout or []
-    smap = scene_map.main(sfm, feature_path, path, exclude=holdout)
+    smap = scene_map.main(sfm, feature_path, path, exclude=holdout, max_align_px=max_align_px)
     if holdout:
         from .io.text import write_poses, write_query_list
         from .pipeline import holdout_queries
@@ -110,7 +114,8 @@ def _print_map_info(smap, path: Path) -> None:
     console.print(
         f"  {info['points']} points, {info['database_images']} database images, "
         f"{info['observations_aligned']} keypoint-aligned observations "
-        f"({info['mean_points_per_image']:.0f} per image)"
+        f"({info['mean_points_per_image']:.0f} per image, median keypoint-point distance "
+        f"{info['median_align_error_px']:.2f} px)"
     )
     console.print(
         f"  storage: {info['file_mb']:.2f} MB on disk (points xyz+rgb "

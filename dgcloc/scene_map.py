@@ -247,11 +247,11 @@ def build_map(
     the model was built from other features.
     """
     exclude = set(exclude)
-    images = sorted(
-        (im for im in rec.images.values() if im.has_pose and im.name not in exclude),
-        key=lambda im: im.name,
-    )
-    if not images:
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    unknown = exclude - {im.name for im in images}
+    if unknown:
+        raise DgclocError(f"cannot exclude {sorted(unknown)}: not registered in the model")
+    if len(exclude) == len(images):
         raise DgclocError("no registered database image left in the model")
     image_index = {im.image_id: i for i, im in enumerate(images)}
     point_ids = np.array(sorted(rec.points3D.keys()), dtype=np.int64)
@@ -275,7 +275,11 @@ def build_map(
             sorted({point_index[p.point3D_id] for p in im.points2D if p.has_point3D()}),
             dtype=np.int64,
         )
-        keypoints = read_features(feature_path, im.name, with_descriptors=False).keypoints
+        if im.name in exclude:  # removed below; its keypoints are not needed
+            observed = observed[:0]
+            keypoints = np.zeros((0, 2), np.float32)
+        else:
+            keypoints = read_features(feature_path, im.name, with_descriptors=False).keypoints
         points_cam = cam_from_world.transform(xyz[observed])
         in_front = points_cam[:, 2] > 0
         observed, points_cam = observed[in_front], points_cam[in_front]
@@ -309,8 +313,10 @@ def build_map(
         obs_align_error=np.concatenate(obs_err),
         n_model_observations=int(sum(track_lengths)),
     )
-    # Points no remaining db image sees (all observers excluded) are of no use.
-    return scene_map.without_images([], min_track_length=1)
+    if exclude:
+        # As if the model had been built without them: points need two remaining views.
+        return scene_map.without_images(exclude, min_track_length=2)
+    return scene_map
 
 
 def main(

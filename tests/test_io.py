@@ -1,11 +1,11 @@
 import h5py
 import numpy as np
 import pytest
+from builders import make_features
 
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera, Rigid3d
 from dgcloc.io.features import (
-    Features,
     list_h5_names,
     open_h5,
     read_features,
@@ -20,16 +20,6 @@ from dgcloc.io.text import (
     write_poses,
     write_query_list,
 )
-
-
-def make_features(rng, n=50, descriptors=True):
-    return Features(
-        keypoints=rng.uniform(0, 100, (n, 2)).astype(np.float32),
-        scores=rng.uniform(0, 1, n).astype(np.float32),
-        colors=rng.integers(0, 256, (n, 3)).astype(np.uint8),
-        image_size=(120, 90),
-        descriptors=rng.uniform(0, 200, (n, 128)).astype(np.float32) if descriptors else None,
-    )
 
 
 def test_features_round_trip_hloc_layout(tmp_path, rng):

@@ -1,0 +1,114 @@
+"""Bad input through the real command line: one line naming the file, exit 1, no output."""
+
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+from builders import make_features, toy_map
+
+from dgcloc.io.features import open_h5, write_features
+
+
+def dgcloc(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "dgcloc.cli", *map(str, args)],
+        capture_output=True, text=True, cwd=cwd, timeout=120,
+    )
+
+
+def assert_clean_error(proc, *fragments):
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error:") and "Traceback" not in proc.stderr
+    for fragment in fragments:
+        assert str(fragment) in lines[0], lines[0]
+
+
+@pytest.fixture
+def workdir(tmp_path, rng):
+    """A small valid work directory: features of db images a, b, c and a toy map."""
+    with open_h5(tmp_path / "features.h5", "w") as fd:
+        for name in "abc":
+            write_features(fd, name, make_features(rng, 20))
+    toy_map().save(tmp_path / "map.h5")
+    (tmp_path / "pairs-query.txt").write_text("q.jpg a\nq.jpg b\n")
+    (tmp_path / "queries.txt").write_text("q.jpg SIMPLE_PINHOLE 100 100 50 50 50\n")
+    return tmp_path
+
+
+def test_help_lists_subcommands():
+    proc = dgcloc("--help")
+    assert proc.returncode == 0
+    for cmd in ("extract", "map", "pairs", "match", "localize", "report", "demo"):
+        assert cmd in proc.stdout
+
+
+@pytest.mark.parametrize("case", ["missing", "unreadable", "no-keypoints"])
+def test_extract_bad_image(tmp_path, case):
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "ok.png"), (np.random.default_rng(0).random((64, 64)) * 255)
+                .astype(np.uint8))
+    if case == "unreadable":
+        (images / "bad.png").write_bytes(b"not an image")
+    elif case == "no-keypoints":
+        cv2.imwrite(str(images / "bad.png"), np.zeros((40, 40), np.uint8))
+    (tmp_path / "list.txt").write_text("ok.png\nbad.png\n")
+    proc = dgcloc("extract", "--images", images, "--image-list", tmp_path / "list.txt",
+                  "--workdir", tmp_path)
+    msg = {"missing": "image not found", "unreadable": "cannot read image",
+           "no-keypoints": "no keypoints"}[case]
+    assert_clean_error(proc, images / "bad.png", msg)
+    assert not (tmp_path / "features.h5").exists()
+
+
+def test_map_model_without_points(tmp_path):
+    model = tmp_path / "model"
+    model.mkdir()
+    pycolmap.Reconstruction().write(model)
+    proc = dgcloc("map", "--sfm", model, "--workdir", tmp_path)
+    assert_clean_error(proc, model, "no 3D points")
+    assert not (tmp_path / "map.h5").exists()
+
+
+def test_match_query_missing_from_features(workdir):
+    proc = dgcloc("match", "--queries", workdir / "queries.txt", "--workdir", workdir)
+    assert_clean_error(proc, workdir / "features.h5", "'q.jpg' is not in the features file")
+    assert not (workdir / "matches-sift-nn.h5").exists()
+
+
+@pytest.mark.parametrize(
+    "which, text, msg",
+    [
+        ("pairs", "q.jpg a 0.9\n", "line 1"),
+        ("queries", "q.jpg SIMPLE_PINHOLE 100 100 nan 50 50\n", "non-finite"),
+        ("queries", "q.jpg SIMPLE_PINHOLE 100\n", "line 1"),
+    ],
+)
+def test_match_malformed_inputs(workdir, which, text, msg):
+    bad = workdir / f"bad_{which}.txt"
+    bad.write_text(text)
+    queries = bad if which == "queries" else workdir / "queries.txt"
+    pairs = bad if which == "pairs" else workdir / "pairs-query.txt"
+    proc = dgcloc("match", "--workdir", workdir, "--queries", queries, "--pairs", pairs)
+    assert_clean_error(proc, bad, msg)
+    assert not (workdir / "matches-sift-nn.h5").exists()
+
+
+def test_report_malformed_pose_file(tmp_path):
+    gt = tmp_path / "gt.txt"
+    gt.write_text("q.jpg 1 0 0 0 0 0 0\n")
+    bad = tmp_path / "poses.txt"
+    bad.write_text("q.jpg 1 0 0 0 0 0\n")
+    proc = dgcloc("report", "--poses", bad, "--gt", gt, "--output", tmp_path / "rep")
+    assert_clean_error(proc, bad, "line 1")
+    assert not (tmp_path / "rep" / "report.json").exists()
+
+
+def test_missing_input_file(tmp_path):
+    proc = dgcloc("map", "--info", tmp_path / "nope.h5")
+    assert_clean_error(proc, tmp_path / "nope.h5", "file not found")

@@ -1,0 +1,40 @@
+"""End-to-end runs on real photos (marked slow; CI runs them too)."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from dgcloc import demo
+from dgcloc.io.text import read_poses
+from dgcloc.pipeline import run
+
+
+@pytest.mark.slow
+def test_generic_scene_holdout_run_and_stage_reuse(tmp_path):
+    root = shared_path("data", "real", "maupertuis_colmap_kapture")
+    work = tmp_path / "work"
+    out = run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False)
+    poses = read_poses(out.poses)
+    assert list(poses) == ["01.jpg"]
+    report = json.loads(out.report.read_text())
+    q = report["queries"][0]
+    assert q["localized"] and q["rotation_deg"] < 2.0
+    for name in ("report.md", "error_curves.png", "poses_log.json", "map.h5"):
+        assert (work / name).exists()
+    stamp = (work / "matches-sift-nn.h5").stat().st_mtime_ns
+    again = run(work, root / "images", root / "reconstruction", holdout=["01.jpg"],
+                progress=False)
+    assert (work / "matches-sift-nn.h5").stat().st_mtime_ns == stamp  # reused
+    np.testing.assert_array_equal(read_poses(again.poses)["01.jpg"].rotation,
+                                  poses["01.jpg"].rotation)  # seeded: identical
+
+
+@pytest.mark.slow
+def test_demo_localizes_most_images(tmp_path):
+    outputs = demo.main(tmp_path / "demo", progress=False)
+    report = json.loads(outputs["sift-nn:json"].read_text())
+    assert report["extra"]["n_localized"] >= 8
+    assert report["extra"]["median_center_error_relative"] < 0.05
+    assert len(read_poses(outputs["sift-nn:poses"])) == report["extra"]["n_localized"]
