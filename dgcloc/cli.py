@@ -21,8 +21,31 @@ app = typer.Typer(
 console = Console()
 
 Workdir = Annotated[Path, typer.Option(help="Folder for outputs (created if missing).")]
+OptWorkdir = Annotated[
+    Path | None, typer.Option(help="Folder for outputs; default place of every file.")
+]
 Images = Annotated[Path, typer.Option(help="Image root; names are relative to it.")]
 Sfm = Annotated[Path, typer.Option(help="COLMAP model (binary or text) of the database images.")]
+
+
+Weights = Annotated[
+    Path | None, typer.Option(help="DGC-GNN weights (dgcloc format or the authors' .ckpt).")
+]
+Merge = Annotated[
+    str, typer.Option(help="DGC-GNN merge mode: 'after' (per db image) or 'before' (pooled).")
+]
+MatchThreshold = Annotated[
+    float, typer.Option(help="DGC-GNN classifier threshold θ (0.7 suits Cambridge).")
+]
+Bf16 = Annotated[bool, typer.Option(help="DGC-GNN in bfloat16 autocast (faster on AMX CPUs).")]
+
+
+def _matcher_options(matcher: str, weights, merge, match_threshold, bf16) -> dict:
+    if matcher != "dgcgnn":
+        return {}
+    if merge not in ("after", "before"):
+        raise DgclocError(f"--merge must be 'after' or 'before', got {merge!r}")
+    return {"weights": weights, "merge": merge, "threshold": match_threshold, "bf16": bf16}
 
 
 def _out(path: Path | None, workdir: Path | None, default: str) -> Path:
@@ -44,7 +67,7 @@ def _names(path: Path | None) -> list[str] | None:
 @app.command()
 def extract(
     images: Images,
-    workdir: Workdir | None = None,
+    workdir: OptWorkdir = None,
     output: Annotated[Path | None, typer.Option(help="features.h5 to write.")] = None,
     image_list: Annotated[
         Path | None, typer.Option(help="Only these images (first column of each line).")
@@ -68,7 +91,7 @@ def extract(
 def map_(
     sfm: Annotated[Path | None, typer.Option(help="COLMAP model of the database images.")] = None,
     features: Annotated[Path | None, typer.Option(help="features.h5 of the db images.")] = None,
-    workdir: Workdir | None = None,
+    workdir: OptWorkdir = None,
     output: Annotated[Path | None, typer.Option(help="map.h5 to write.")] = None,
     holdout: Annotated[
         list[str] | None,
@@ -128,7 +151,7 @@ def _print_map_info(smap, path: Path) -> None:
 @app.command()
 def pairs(
     output: Annotated[Path | None, typer.Option(help="Pair file to write.")] = None,
-    workdir: Workdir | None = None,
+    workdir: OptWorkdir = None,
     map_path: Annotated[Path | None, typer.Option("--map", help="map.h5")] = None,
     features: Annotated[Path | None, typer.Option(help="features.h5 (for retrieval).")] = None,
     queries: Annotated[
@@ -157,7 +180,7 @@ def pairs(
 @app.command()
 def match(
     queries: Annotated[Path, typer.Option(help="Query list with intrinsics.")],
-    workdir: Workdir | None = None,
+    workdir: OptWorkdir = None,
     features: Annotated[Path | None, typer.Option(help="features.h5")] = None,
     map_path: Annotated[Path | None, typer.Option("--map", help="map.h5")] = None,
     pairs_path: Annotated[Path | None, typer.Option("--pairs", help="Retrieval pairs.")] = None,
@@ -166,17 +189,23 @@ def match(
         "sift-nn"
     ),
     topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+    weights: Weights = None,
+    merge: Merge = "after",
+    match_threshold: MatchThreshold = 0.5,
+    bf16: Bf16 = False,
 ):
     """2D-3D matches of each query against the points of its top-k db images."""
     from . import match as match_stage
+    from . import matchers
     from .io.text import read_pairs, read_query_list
 
     path = _out(output, workdir, f"matches-{matcher}.h5")
+    options = _matcher_options(matcher, weights, merge, match_threshold, bf16)
     match_stage.main(
         features or _out(None, workdir, "features.h5"),
         map_path or _out(None, workdir, "map.h5"),
         read_pairs(pairs_path or _out(None, workdir, "pairs-query.txt")),
-        read_query_list(queries), path, matcher, topk,
+        read_query_list(queries), path, matchers.create(matcher, **options), topk,
     )
     console.print(f"matches: {path}")
 
@@ -193,13 +222,22 @@ def localize(
     pairs_path: Annotated[Path | None, typer.Option("--pairs", help="Given pair file.")] = None,
     gt: Annotated[Path | None, typer.Option(help="Ground-truth poses (hloc format).")] = None,
     matches: Annotated[
-        Path | None, typer.Option(help="Only run PnP on this matches file (stage mode).")
+        Path | None,
+        typer.Option(help="Stage mode: only run PnP on this matches file (needs --queries)."),
     ] = None,
+    features: Annotated[Path | None, typer.Option(help="features.h5 (stage mode).")] = None,
+    map_path: Annotated[Path | None, typer.Option("--map", help="map.h5 (stage mode).")] = None,
     matcher: Annotated[str, typer.Option(help="Matcher name.")] = "sift-nn",
     topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+    weights: Weights = None,
+    merge: Merge = "after",
+    match_threshold: MatchThreshold = 0.5,
+    bf16: Bf16 = False,
     solver: Annotated[str, typer.Option(help="opencv | pycolmap")] = "opencv",
     method: Annotated[str, typer.Option(help="ap3p | p3p (opencv)")] = "ap3p",
-    threshold: Annotated[float, typer.Option(help="RANSAC threshold in pixels.")] = 12.0,
+    max_error_px: Annotated[
+        float, typer.Option(help="RANSAC threshold in pixels (divided by the focal length).")
+    ] = 12.0,
     iterations: Annotated[int, typer.Option(help="RANSAC iterations.")] = 10_000,
     confidence: Annotated[float, typer.Option(help="RANSAC confidence.")] = 0.9999,
     seed: Annotated[int, typer.Option(help="RANSAC seed (reproducible poses).")] = 0,
@@ -208,23 +246,29 @@ def localize(
     """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run."""
     from .localize import PnPConfig
 
-    pnp = PnPConfig(solver=solver, method=method, max_error_px=threshold,
+    if solver not in ("opencv", "pycolmap") or method not in ("ap3p", "p3p"):
+        raise DgclocError(f"unknown --solver {solver!r} / --method {method!r}")
+    pnp = PnPConfig(solver=solver, method=method, max_error_px=max_error_px,
                     iterations=iterations, confidence=confidence, seed=seed)
     if matches is not None:
-        _localize_stage(workdir, matches, queries, pnp, gt, units)
+        _localize_stage(workdir, matches, queries, pnp, gt, units,
+                        features or workdir / "features.h5", map_path or workdir / "map.h5")
         return
     if images is None or sfm is None:
         raise DgclocError("a whole run needs --images and --sfm (or give --matches)")
     from .pipeline import RunConfig, run
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
-              RunConfig(matcher=matcher, topk=topk, pnp=pnp, units=units), console=console)
+              RunConfig(matcher=matcher, topk=topk, pnp=pnp, units=units,
+                        matcher_options=_matcher_options(matcher, weights, merge,
+                                                         match_threshold, bf16)),
+              console=console)
     n_ok = sum(r.success for r in out.results)
     console.print(f"localized {n_ok} / {len(out.results)} queries → {out.poses}")
     console.print(f"report: {out.report}")
 
 
-def _localize_stage(workdir, matches, queries, pnp, gt, units):
+def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map_path):
     from .evaluation import evaluate_poses
     from .io.text import read_poses, read_query_list
     from .pipeline import localize_all, write_pose_outputs
@@ -234,8 +278,8 @@ def _localize_stage(workdir, matches, queries, pnp, gt, units):
     if queries is None:
         raise DgclocError("give --queries with --matches")
     cams = read_query_list(queries)
-    smap = SceneMap.load(workdir / "map.h5")
-    results = localize_all(workdir / "features.h5", smap, matches, cams, pnp)
+    smap = SceneMap.load(map_path)
+    results = localize_all(feature_path, smap, matches, cams, pnp)
     poses, _ = write_pose_outputs(workdir, results, pnp)
     console.print(f"localized {sum(r.success for r in results)} / {len(results)} → {poses}")
     if gt is not None:
@@ -261,7 +305,7 @@ def report(
     ] = None,
     title: Annotated[str, typer.Option(help="Report title.")] = "dgcloc report",
     log: Annotated[
-        Path | None, typer.Option(help="poses_log.json, for per-stage timings.")
+        Path | None, typer.Option(help="poses_log.json: report the summed PnP time.")
     ] = None,
 ):
     """Errors under both protocols (hloc and GoMatch/DGC-GNN), recall, tables and plots."""

@@ -23,9 +23,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import track
 
+from . import __version__, matchers, scene_map
 from . import features as extract_stage
 from . import match as match_stage
-from . import matchers, scene_map
 from .errors import DgclocError
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import Camera, Rigid3d
@@ -62,7 +62,7 @@ class RunOutputs:
 
 
 def _fingerprint(**values) -> str:
-    blob = json.dumps(values, sort_keys=True, default=str)
+    blob = json.dumps({"dgcloc": __version__, **values}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -142,8 +142,6 @@ def run(
     conf = conf or RunConfig()
     console = console or Console()
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    book = _StageBook(workdir)
     timings: dict[str, float] = {}
     holdout = list(holdout)
 
@@ -156,10 +154,19 @@ def run(
         raise DgclocError("give --queries LIST or --holdout NAME")
     if gt is not None:
         gt_poses = read_poses(gt)
+    workdir.mkdir(parents=True, exist_ok=True)
+    book = _StageBook(workdir)
 
     t = time.perf_counter()
     db_names = sorted(im.name for im in scene_map.read_model(sfm).images.values() if im.has_pose)
     db_names = [n for n in db_names if n not in set(holdout)]
+    in_model = sorted(set(query_cams) & set(db_names))
+    if in_model:
+        console.print(
+            f"[yellow]warning:[/] {len(in_model)} queries (e.g. {in_model[0]}) are database "
+            "images of the model, so the map still holds their own points; use --holdout "
+            "to localize model images honestly"
+        )
     feature_path = workdir / "features.h5"
     extract_conf = extract_stage.with_max_keypoints(
         extract_stage.confs["sift"], conf.max_keypoints
@@ -175,7 +182,8 @@ def run(
 
     t = time.perf_counter()
     map_path = workdir / "map.h5"
-    fp = _fingerprint(sfm=str(Path(sfm).resolve()), exclude=sorted(holdout), features=fp)
+    fp = _fingerprint(sfm=str(Path(sfm).resolve()), exclude=sorted(holdout), features=fp,
+                      map_version=scene_map.MAP_VERSION)
     if book.fresh(map_path, fp):
         smap = SceneMap.load(map_path)
     else:
@@ -191,6 +199,7 @@ def run(
         if missing:
             raise DgclocError(f"no pairs for query {missing[0]!r}", pairs)
         write_pairs(pairs_path, {q: retrieval[q] for q in query_cams})
+        book.record(pairs_path, _fingerprint(given=pairs_path.read_text()))
     else:
         fp_pairs = _fingerprint(map=fp, queries=sorted(query_cams), topk=conf.topk)
         if not book.fresh(pairs_path, fp_pairs):
@@ -204,7 +213,8 @@ def run(
     matches_path = workdir / f"matches-{conf.matcher}.h5"
     fp = _fingerprint(
         map=fp, pairs=pairs_path.read_text(), matcher=conf.matcher,
-        options=conf.matcher_options, topk=conf.topk, queries=sorted(query_cams),
+        options=conf.matcher_options, topk=conf.topk,
+        queries=sorted((n, asdict(c)) for n, c in query_cams.items()),
     )
     if not book.fresh(matches_path, fp):
         matcher = matchers.create(conf.matcher, **conf.matcher_options)

@@ -25,7 +25,7 @@ from .io.atomic import atomic_path
 from .io.features import open_h5, read_features
 
 MAP_FORMAT = "dgcloc-map"
-MAP_VERSION = 1
+MAP_VERSION = 2
 SIFT_DESCRIPTOR_BYTES = 128
 
 
@@ -178,6 +178,10 @@ class SceneMap:
         with open_h5(path, "r") as fd:
             if fd.attrs.get("format") != MAP_FORMAT:
                 raise DgclocError("not a dgcloc map file (run `dgcloc map`)", path)
+            if fd.attrs.get("version") != MAP_VERSION:
+                raise DgclocError(
+                    f"map format version {fd.attrs.get('version')}, this dgcloc reads "
+                    f"{MAP_VERSION}: rebuild it with `dgcloc map`", path)
             try:
                 pts, img = fd["points3D"], fd["images"]
                 cameras = []

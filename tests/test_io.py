@@ -116,3 +116,15 @@ def test_malformed_lines_name_file_and_line(tmp_path, reader, text, msg):
 def test_missing_text_file(tmp_path):
     with pytest.raises(DgclocError, match="file not found"):
         read_pairs(tmp_path / "none.txt")
+
+
+def test_atomic_outputs_get_normal_permissions(tmp_path):
+    import os
+
+    from dgcloc.io.atomic import write_text_atomic
+
+    write_text_atomic(tmp_path / "out.txt", "x")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "out.txt").stat().st_mode & 0o777 == 0o666 & ~umask
+    assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]

@@ -29,6 +29,14 @@ def test_generic_scene_holdout_run_and_stage_reuse(tmp_path):
     assert (work / "matches-sift-nn.h5").stat().st_mtime_ns == stamp  # reused
     np.testing.assert_array_equal(read_poses(again.poses)["01.jpg"].rotation,
                                   poses["01.jpg"].rotation)  # seeded: identical
+    # A given pair file replaces retrieval for that run only.
+    given = tmp_path / "pairs.txt"
+    given.write_text("01.jpg 03.jpg\n")
+    run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], pairs=given,
+        progress=False)
+    assert (work / "pairs-query.txt").read_text() == "01.jpg 03.jpg"
+    run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False)
+    assert len((work / "pairs-query.txt").read_text().split("\n")) == 3
 
 
 @pytest.mark.slow

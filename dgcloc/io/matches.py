@@ -1,4 +1,4 @@
-"""``matches2d3d.h5``: per query group (nested by ``/`` as hloc), its 2D-3D correspondences.
+"""``matches-<matcher>.h5``: per query group (nested by ``/`` as hloc), its 2D-3D correspondences.
 
 Datasets: ``keypoint_index`` (K,) int64 into the query's keypoints in features.h5,
 ``point3D_id`` (K,) int64 COLMAP point ids, ``scores`` (K,) float32. Attributes: the

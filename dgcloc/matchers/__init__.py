@@ -36,7 +36,7 @@ def create(name: str, **options) -> Matcher:
 
 
 def _load_builtin() -> None:
-    from . import sift_nn  # noqa: F401
+    from . import dgcgnn, sift_nn  # noqa: F401
 
 
 __all__ = [

@@ -1,0 +1,104 @@
+"""The DGC-GNN matcher in the pipeline: bearings + colours in, classified matches out.
+
+2D side: the query's undistorted bearings (keypoints are already in the reference's
+lexicographic order, spec §1.1); 3D side: each retrieved db image's points as bearings in
+*that* image's frame (§1.2). Colours are mapped to [-1, 1] (§1.3). Two merge modes (§1.4):
+
+* ``after`` (default, the localization protocol): each db image is matched separately
+  against the full query; a (3D, 2D) pair keeps its best classifier probability; pairs
+  above the threshold become matches, so a keypoint may match several 3D points.
+* ``before``: the db images' points are pooled first (first occurrence in retrieval
+  order wins, then sorted by point id) and matched once.
+
+A db image (after) or the pooled set (before) with fewer than ``min_points`` 3D points is
+skipped; more than ``max_points`` are randomly subsampled with a fixed seed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from . import register
+from .base import DatabaseView, Matches2D3D, QueryView, merge_matches
+
+
+@dataclass(frozen=True)
+class DGCGNNMatcherConfig:
+    weights: Path | None = None
+    merge: Literal["after", "before"] = "after"
+    threshold: float = 0.5
+    min_points: int = 10
+    max_points: int = 1024
+    seed: int = 933  # the reference's evaluation seed
+    bf16: bool = False
+
+
+def colors_to_unit(rgb: np.ndarray) -> np.ndarray:
+    """uint8 RGB → [-1, 1], as the reference's data loader (c / 255 * 2 - 1)."""
+    return (np.asarray(rgb, np.float64) / 255.0 * 2.0 - 1.0).astype(np.float32)
+
+
+class DGCGNNMatcher:
+    name = "dgcgnn"
+    needs_descriptors = False
+
+    def __init__(self, weights: str | Path | None = None, merge: str = "after",
+                 threshold: float = 0.5, bf16: bool = False, **options):
+        from ..model import load_matcher
+
+        self.conf = DGCGNNMatcherConfig(
+            weights=Path(weights) if weights is not None else None, merge=merge,
+            threshold=threshold, bf16=bf16, **options,
+        )
+        self.model = load_matcher(self.conf.weights)
+
+    def _subsample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        if n <= self.conf.max_points:
+            return np.arange(n)
+        return np.sort(rng.choice(n, self.conf.max_points, replace=False))
+
+    def _pool(self, database: Sequence[DatabaseView]) -> list[DatabaseView]:
+        """Merge-before-match: one point set, first occurrence in rank order, sorted by id."""
+        if not database:
+            return []
+        points = np.concatenate([d.point_index for d in database])
+        _, first = np.unique(points, return_index=True)  # sorted by point, first occurrence
+        stack = {k: np.concatenate([getattr(d, k) for d in database])
+                 for k in ("bearings", "colors")}
+        return [DatabaseView("+".join(d.name for d in database), points[first],
+                             stack["bearings"][first], stack["colors"][first], None)]
+
+    @torch.inference_mode()
+    def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
+        rng = np.random.default_rng(self.conf.seed)
+        sets = self._pool(database) if self.conf.merge == "before" else list(database)
+        if len(query.keypoints) == 0:
+            return Matches2D3D.empty()
+        device = next(self.model.parameters()).device
+        pts2d = torch.as_tensor(query.bearings, dtype=torch.float32, device=device)
+        col2d = torch.as_tensor(colors_to_unit(query.colors), device=device)
+        per_image = []
+        for db in sets:
+            if len(db.point_index) < self.conf.min_points:
+                continue
+            keep = self._subsample(len(db.point_index), rng)
+            pts3d = torch.as_tensor(db.bearings[keep], dtype=torch.float32, device=device)
+            col3d = torch.as_tensor(colors_to_unit(db.colors[keep]), device=device)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.conf.bf16):
+                out = self.model(pts2d, col2d, pts3d, col3d)
+            probs = out["match_probs"][:-1, :-1].float().cpu().numpy()
+            i3d, i2d = np.nonzero(probs > self.conf.threshold)
+            per_image.append(Matches2D3D(i2d.astype(np.int64), db.point_index[keep][i3d],
+                                         probs[i3d, i2d].astype(np.float32)))
+        return merge_matches(per_image)
+
+
+@register("dgcgnn")
+def _create(**options) -> DGCGNNMatcher:
+    return DGCGNNMatcher(**options)
