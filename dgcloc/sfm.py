@@ -28,8 +28,12 @@ def quiet_colmap() -> Iterator[None]:
         pycolmap.logging.minloglevel = previous
 
 
-def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: int = -1) -> Path:
-    """Build (or reuse) ``output_dir/model`` from all images in ``image_dir``."""
+def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: int = 1) -> Path:
+    """Build (or reuse) ``output_dir/model`` from all images in ``image_dir``.
+
+    One thread by default: COLMAP's multi-threaded stages are not reproducible, and the
+    demo's ground truth should be the same on every run.
+    """
     output_dir = Path(output_dir)
     model_dir = output_dir / "model"
     if (model_dir / "images.bin").exists():
@@ -46,7 +50,9 @@ def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: i
             database, image_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE,
             extraction_options=extraction,
         )
-        pycolmap.match_exhaustive(database)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = num_threads
+        pycolmap.match_exhaustive(database, matching_options=matching)
         options = pycolmap.IncrementalPipelineOptions()
         options.random_seed = seed
         options.num_threads = num_threads
