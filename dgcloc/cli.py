@@ -212,7 +212,17 @@ def match(
 
 @app.command()
 def localize(
-    workdir: Workdir,
+    workdir: OptWorkdir = None,
+    dataset: Annotated[
+        str | None, typer.Option(help="Benchmark dataset: 7scenes | cambridge.")
+    ] = None,
+    scene: Annotated[
+        str | None, typer.Option(help="Scene of --dataset (e.g. chess, KingsCollege) or 'all'.")
+    ] = None,
+    root: Annotated[Path | None, typer.Option(help="Dataset root (see docs/datasets.md).")] = None,
+    route: Annotated[
+        str, typer.Option(help="7Scenes: 'sfm' (Sattler's model) or 'depth' (GoMatch's).")
+    ] = "sfm",
     images: Annotated[Path | None, typer.Option(help="Image root (whole run).")] = None,
     sfm: Annotated[Path | None, typer.Option(help="COLMAP model (whole run).")] = None,
     queries: Annotated[Path | None, typer.Option(help="Query list with intrinsics.")] = None,
@@ -250,6 +260,12 @@ def localize(
         raise DgclocError(f"unknown --solver {solver!r} / --method {method!r}")
     pnp = PnPConfig(solver=solver, method=method, max_error_px=max_error_px,
                     iterations=iterations, confidence=confidence, seed=seed)
+    options = _matcher_options(matcher, weights, merge, match_threshold, bf16)
+    if dataset is not None:
+        _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk)
+        return
+    if workdir is None:
+        raise DgclocError("give --workdir")
     if matches is not None:
         _localize_stage(workdir, matches, queries, pnp, gt, units,
                         features or workdir / "features.h5", map_path or workdir / "map.h5")
@@ -260,12 +276,42 @@ def localize(
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
               RunConfig(matcher=matcher, topk=topk, pnp=pnp, units=units,
-                        matcher_options=_matcher_options(matcher, weights, merge,
-                                                         match_threshold, bf16)),
+                        matcher_options=options),
               console=console)
     n_ok = sum(r.success for r in out.results)
     console.print(f"localized {n_ok} / {len(out.results)} queries → {out.poses}")
     console.print(f"report: {out.report}")
+
+
+def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk):
+    """A benchmark scene (or all) with the dataset's protocol defaults."""
+    from .datasets import DATASETS, PROTOCOLS, prepare_scene
+    from .localize import confs
+    from .pipeline import RunConfig, run_scene, scene_from_dataset
+
+    if dataset not in DATASETS:
+        raise DgclocError(f"unknown dataset {dataset!r}; datasets: {', '.join(DATASETS)}")
+    if scene is None or root is None:
+        raise DgclocError("--dataset needs --scene and --root")
+    scenes = DATASETS[dataset].evaluated_scenes if scene == "all" else [scene]
+    protocol = PROTOCOLS.get((dataset, route))
+    if protocol is None:
+        raise DgclocError(f"{dataset} has no {route!r} route")
+    for name in scenes:
+        out = workdir if workdir is not None and len(scenes) == 1 else (
+            (workdir or Path("outputs") / dataset) / name)
+        if workdir is None:
+            out = Path("outputs") / dataset / name
+        inputs = prepare_scene(dataset, name, root, out, route)
+        conf = RunConfig(matcher=matcher, matcher_options=options,
+                         topk=topk if topk != 10 else inputs.protocol.topk,
+                         pnp=confs[inputs.protocol.pnp], units=inputs.units)
+        console.print(f"[bold]{dataset} / {name}[/] ({inputs.protocol.name}, route {route})")
+        res = run_scene(scene_from_dataset(inputs), out, conf,
+                        title=f"{dataset} {name} ({matcher}, {inputs.protocol.name})",
+                        console=console)
+        n_ok = sum(r.success for r in res.results)
+        console.print(f"localized {n_ok} / {len(res.results)} queries → {res.poses}")
 
 
 def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map_path):
@@ -343,6 +389,30 @@ def demo(
     from . import demo as demo_module
 
     demo_module.main(workdir, matcher or ["sift-nn"], topk, console=console)
+
+
+data_app = typer.Typer(help="Benchmark datasets: check what is present.", no_args_is_help=True)
+app.add_typer(data_app, name="data")
+
+
+@data_app.command("check")
+def data_check(
+    dataset: Annotated[str, typer.Option(help="7scenes | cambridge")],
+    root: Annotated[Path, typer.Option(help="Dataset root.")],
+    scene: Annotated[list[str] | None, typer.Option(help="Only these scenes. Repeatable.")] = None,
+    route: Annotated[str, typer.Option(help="Route whose required files must be there.")] = "sfm",
+):
+    """List, per scene, the required files that are present or missing, and their sources."""
+    from .datasets.check import check_dataset, format_check, missing
+
+    statuses = check_dataset(dataset, root, scene)
+    console.print(format_check(statuses), highlight=False, markup=False, soft_wrap=True)
+    absent = missing(statuses, route)
+    if absent:
+        Console(stderr=True).print(
+            f"error: {len(absent)} file(s) needed by the {route} route are missing under {root}",
+            highlight=False, markup=False)
+        raise typer.Exit(1)
 
 
 @app.command("matchers")

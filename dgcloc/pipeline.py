@@ -16,7 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -125,6 +125,20 @@ def write_pose_outputs(workdir: Path, results: Sequence[PoseResult], conf: PnPCo
     return poses_path, log_path
 
 
+@dataclass
+class Scene:
+    """What one run localizes: images, db images, queries, and how the map is built."""
+
+    images: Path
+    db_names: list[str]
+    queries: dict[str, Camera]
+    build_map: Callable[[Path, Path], SceneMap]  # (features.h5, map.h5) -> saved SceneMap
+    map_fingerprint: str
+    gt: dict[str, Rigid3d] = field(default_factory=dict)
+    pairs: dict[str, list[str]] | None = None
+    thresholds: tuple = DEFAULT_THRESHOLDS
+
+
 def run(
     workdir: Path,
     images: Path,
@@ -138,13 +152,9 @@ def run(
     progress: bool = True,
     console: Console | None = None,
 ) -> RunOutputs:
-    """Run extract → map → pairs → match → localize (→ report) in ``workdir``."""
-    conf = conf or RunConfig()
+    """Run extract → map → pairs → match → localize (→ report) on a generic scene."""
     console = console or Console()
-    workdir = Path(workdir)
-    timings: dict[str, float] = {}
     holdout = list(holdout)
-
     gt_poses: dict[str, Rigid3d] = {}
     if holdout:
         query_cams, gt_poses = holdout_queries(sfm, holdout)
@@ -154,10 +164,12 @@ def run(
         raise DgclocError("give --queries LIST or --holdout NAME")
     if gt is not None:
         gt_poses = read_poses(gt)
-    workdir.mkdir(parents=True, exist_ok=True)
-    book = _StageBook(workdir)
-
-    t = time.perf_counter()
+    retrieval = None
+    if pairs is not None:
+        retrieval = read_pairs(pairs)
+        missing = [q for q in query_cams if q not in retrieval]
+        if missing:
+            raise DgclocError(f"no pairs for query {missing[0]!r}", pairs)
     db_names = sorted(im.name for im in scene_map.read_model(sfm).images.values() if im.has_pose)
     db_names = [n for n in db_names if n not in set(holdout)]
     in_model = sorted(set(query_cams) & set(db_names))
@@ -167,38 +179,65 @@ def run(
             "images of the model, so the map still holds their own points; use --holdout "
             "to localize model images honestly"
         )
+
+    def build(feature_path: Path, map_path: Path) -> SceneMap:
+        return scene_map.main(sfm, feature_path, map_path, exclude=holdout, progress=progress)
+
+    scene = Scene(
+        images=Path(images), db_names=db_names, queries=query_cams, build_map=build,
+        map_fingerprint=_fingerprint(sfm=str(Path(sfm).resolve()), exclude=sorted(holdout)),
+        gt=gt_poses, pairs=retrieval,
+    )
+    return run_scene(scene, workdir, conf, title, progress, console)
+
+
+def run_scene(
+    scene: Scene,
+    workdir: Path,
+    conf: RunConfig | None = None,
+    title: str | None = None,
+    progress: bool = True,
+    console: Console | None = None,
+) -> RunOutputs:
+    """Every stage of one run in ``workdir``, reusing outputs made from the same inputs."""
+    conf = conf or RunConfig()
+    console = console or Console()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    book = _StageBook(workdir)
+    timings: dict[str, float] = {}
+    query_cams = scene.queries
+
+    t = time.perf_counter()
     feature_path = workdir / "features.h5"
     extract_conf = extract_stage.with_max_keypoints(
         extract_stage.confs["sift"], conf.max_keypoints
     )
-    fp = _fingerprint(images=str(Path(images).resolve()), conf=asdict(extract_conf))
+    fp = _fingerprint(images=str(scene.images.resolve()), conf=asdict(extract_conf))
     if not book.fresh(feature_path, fp):
         feature_path.unlink(missing_ok=True)
-    wanted = sorted(set(db_names) | set(query_cams))
+    wanted = sorted(set(scene.db_names) | set(query_cams))
     if set(wanted) - set(list_h5_names(feature_path)):
-        extract_stage.main(images, feature_path, wanted, extract_conf, progress=progress)
+        extract_stage.main(scene.images, feature_path, wanted, extract_conf, progress=progress)
     book.record(feature_path, fp)
     timings["extract"] = time.perf_counter() - t
 
     t = time.perf_counter()
     map_path = workdir / "map.h5"
-    fp = _fingerprint(sfm=str(Path(sfm).resolve()), exclude=sorted(holdout), features=fp,
+    fp = _fingerprint(scene=scene.map_fingerprint, features=fp,
                       map_version=scene_map.MAP_VERSION)
     if book.fresh(map_path, fp):
         smap = SceneMap.load(map_path)
     else:
-        smap = scene_map.main(sfm, feature_path, map_path, exclude=holdout, progress=progress)
+        smap = scene.build_map(feature_path, map_path)
         book.record(map_path, fp)
     timings["map"] = time.perf_counter() - t
 
     t = time.perf_counter()
     pairs_path = workdir / "pairs-query.txt"
-    if pairs is not None:
-        retrieval = read_pairs(pairs)
-        missing = [q for q in query_cams if q not in retrieval]
-        if missing:
-            raise DgclocError(f"no pairs for query {missing[0]!r}", pairs)
-        write_pairs(pairs_path, {q: retrieval[q] for q in query_cams})
+    if scene.pairs is not None:
+        retrieval = {q: scene.pairs[q] for q in query_cams}
+        write_pairs(pairs_path, retrieval)
         book.record(pairs_path, _fingerprint(given=pairs_path.read_text()))
     else:
         fp_pairs = _fingerprint(map=fp, queries=sorted(query_cams), topk=conf.topk)
@@ -232,10 +271,10 @@ def run(
     title = title or f"dgcloc localize ({conf.matcher}, top-{conf.topk})"
     extra = run_facts(smap, map_path, results, conf)
     report_path = workdir / "report.json"
-    if gt_poses:
+    if scene.gt:
         evaluation = evaluate_poses(
-            {r.name: r.cam_from_world for r in results}, gt_poses, list(query_cams),
-            DEFAULT_THRESHOLDS,
+            {r.name: r.cam_from_world for r in results}, scene.gt, list(query_cams),
+            scene.thresholds,
         )
         write_report(evaluation, workdir, title=title, units=conf.units, timings=timings,
                      extra=extra)
@@ -245,6 +284,24 @@ def run(
                   "timings": timings, "extra": extra}
         write_text_atomic(report_path, json.dumps(record, indent=2))
     return RunOutputs(workdir, poses_path, log_path, report_path, results, timings)
+
+
+def scene_from_dataset(inputs) -> Scene:
+    """A :class:`Scene` from :func:`dgcloc.datasets.prepare_scene`'s inputs."""
+
+    def build(feature_path: Path, map_path: Path) -> SceneMap:
+        smap = inputs.build_map(feature_path)
+        smap.save(map_path)
+        return smap
+
+    return Scene(
+        images=Path(inputs.images), db_names=list(inputs.db_names), queries=inputs.queries,
+        build_map=build,
+        map_fingerprint=_fingerprint(dataset=inputs.dataset, scene=inputs.scene,
+                                     route=inputs.route, sfm=str(inputs.sfm),
+                                     images=str(inputs.images)),
+        gt=inputs.gt, pairs=inputs.pairs, thresholds=tuple(inputs.protocol.thresholds),
+    )
 
 
 def run_facts(smap: SceneMap, map_path: Path | None, results, conf: RunConfig) -> dict:
