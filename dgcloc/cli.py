@@ -415,6 +415,55 @@ def data_check(
         raise typer.Exit(1)
 
 
+@app.command("train-data")
+def train_data(
+    kind: Annotated[str, typer.Argument(help="sfm | rgbd | synthetic")],
+    output: Annotated[Path, typer.Option(help="Sample cache (.h5) to write or extend.")],
+    n: Annotated[int | None, typer.Option("-n", help="Number of samples (all when None).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed (same seed, same samples).")] = 0,
+    images: Annotated[
+        list[Path] | None, typer.Option(help="sfm: image folder (reconstructed unless --sfm).")
+    ] = None,
+    sfm: Annotated[list[Path] | None, typer.Option(help="sfm: COLMAP model per --images.")] = None,
+    megadepth: Annotated[Path | None, typer.Option(help="sfm: MegaDepth root.")] = None,
+    scene: Annotated[list[str] | None, typer.Option(help="sfm: MegaDepth scene id.")] = None,
+    rgbd: Annotated[list[Path] | None, typer.Option(help="rgbd: scene folder.")] = None,
+    rgbd_format: Annotated[str, typer.Option(help="rgbd: 7scenes | scannet.")] = "7scenes",
+    pairs: Annotated[Path | None, typer.Option(help="rgbd: pair file (query db).")] = None,
+    textures: Annotated[
+        list[Path] | None, typer.Option(help="synthetic: folders of photos used as textures.")
+    ] = None,
+    db_per_query: Annotated[int, typer.Option(help="Database images per query.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Start the cache afresh.")] = False,
+):
+    """Build training samples (query keypoints vs. db 3D points with GT) into an h5 cache."""
+    from .training.cache import main as cache_main
+
+    path = cache_main(kind, output, n, seed, overwrite, images=images or (), sfm=sfm or (),
+                      megadepth=megadepth, scenes=scene or (), rgbd=rgbd or (),
+                      rgbd_format=rgbd_format, pairs=pairs, textures=textures or (),
+                      db_per_query=db_per_query)
+    console.print(f"samples: {path}")
+
+
+@app.command()
+def train(
+    config: Annotated[Path, typer.Option(help="Training config (JSON; see docs/training.md).")],
+    output: Annotated[Path | None, typer.Option(help="Run folder (overrides the config).")] = None,
+    resume: Annotated[Path | None, typer.Option(help="Continue from this checkpoint.")] = None,
+    max_steps: Annotated[int | None, typer.Option(help="Stop after this many steps.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed (overrides the config).")] = None,
+):
+    """Train the DGC-GNN matcher (spec §3); also under `torchrun --nproc_per_node K`."""
+    from .training.trainer import TrainConfig
+    from .training.trainer import main as train_main
+
+    cfg = TrainConfig.from_file(config, output=str(output) if output else None,
+                                max_steps=max_steps, seed=seed)
+    summary = train_main(cfg, resume)
+    console.print_json(data=summary)
+
+
 @app.command("matchers")
 def list_matchers():
     """List the available matchers."""

@@ -1,0 +1,351 @@
+"""Training samples from an SfM model: query keypoints against a covisible db image's points.
+
+As DGC-GNN builds them from MegaDepth (spec §1.2, §1.6, §3.3, §5.1):
+
+* pairs: db images whose covisibility overlap with the query lies in [0.35, 1]. Overlap is
+  D2-Net's MegaDepth ``overlap_matrix``: ``overlap[q, d]`` = (3D points seen by both) /
+  (3D points seen by q), so it is asymmetric. Queries need ``min_partners`` of them; up to
+  ``max_partners`` are kept in a random order and the first ``db_per_query`` become samples
+  (top-1 in the reference);
+* query side: fresh SIFT (≤ 1024, :func:`dgcloc.features.extract_sift`) on the query image;
+* db side: the SfM points observed by the db image, projected with its own camera and pose
+  and tied to its own fresh SIFT keypoints by mutual nearest neighbour, without threshold;
+  bearings in the db frame, colours from the SfM points;
+* GT: reprojection with the query pose (:func:`ground_truth_pairs`).
+
+Sources: any COLMAP model plus its image folder (:meth:`SfmScene.from_colmap`), or
+MegaDepth's D2-Net layout (:meth:`SfmScene.from_megadepth`).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse
+
+from ..errors import DgclocError
+from ..features import ExtractConfig, extract_sift, read_image_rgb
+from ..geometry import Camera, Rigid3d
+from ..io.features import Features
+from ..scene_map import mutual_nearest_neighbours, read_model
+from .samples import (
+    MatchingSample,
+    bearings_in_frame,
+    ground_truth_pairs,
+    maybe_control_outliers,
+)
+
+TRAIN_EXTRACT = ExtractConfig(max_keypoints=1024, keep_descriptors=False)
+
+
+@dataclass
+class SfmView:
+    """One registered image: where it is, its camera and pose, the 3D points it observes."""
+
+    name: str
+    path: Path
+    camera: Camera | None  # None: PINHOLE from ``intrinsics`` once the image size is known
+    cam_from_world: Rigid3d
+    point_ids: np.ndarray  # (P,) int64, sorted unique
+    intrinsics: np.ndarray | None = None  # 3x3 K (MegaDepth), COLMAP pixel convention
+
+
+@dataclass
+class SfmScene:
+    """Registered views, the 3D points (ids sorted) and the views' overlap matrix."""
+
+    name: str
+    views: list[SfmView]
+    point_ids: np.ndarray  # (P,) int64 sorted
+    xyz: np.ndarray  # (P, 3) float64
+    rgb: np.ndarray  # (P, 3) uint8
+    overlap: np.ndarray  # (V, V) float, overlap[q, d], -1 where unknown
+    origin: str = ""  # where it was read from (recorded in caches)
+
+    def point_index(self, ids: np.ndarray) -> np.ndarray:
+        """Row of each point id; ids not in the scene raise (corrupt input)."""
+        idx = np.searchsorted(self.point_ids, ids)
+        idx = np.clip(idx, 0, max(len(self.point_ids) - 1, 0))
+        if len(ids) and (len(self.point_ids) == 0 or (self.point_ids[idx] != ids).any()):
+            raise DgclocError(f"scene {self.name}: a view observes a 3D point id not in points3D")
+        return idx
+
+    @classmethod
+    def from_colmap(cls, model_dir: Path, image_dir: Path, name: str | None = None) -> SfmScene:
+        """A COLMAP model (binary or text) and the folder its image names are relative to."""
+        model_dir, image_dir = Path(model_dir), Path(image_dir)
+        if not image_dir.is_dir():
+            raise DgclocError("image folder not found", image_dir)
+        rec = read_model(model_dir)
+        views = []
+        for im in sorted((im for im in rec.images.values() if im.has_pose), key=lambda i: i.name):
+            ids = np.unique(np.array(
+                [p.point3D_id for p in im.points2D if p.has_point3D()], dtype=np.int64))
+            views.append(SfmView(
+                name=im.name,
+                path=image_dir / im.name,
+                camera=Camera.from_pycolmap(rec.cameras[im.camera_id]),
+                cam_from_world=Rigid3d.from_pycolmap(im.cam_from_world()),
+                point_ids=ids,
+            ))
+        point_ids = np.array(sorted(rec.points3D), dtype=np.int64)
+        xyz = np.array([rec.points3D[p].xyz for p in point_ids], np.float64).reshape(-1, 3)
+        rgb = np.array([rec.points3D[p].color for p in point_ids], np.uint8).reshape(-1, 3)
+        return cls(
+            name=name or (image_dir.parent.name if image_dir.name == "images" else image_dir.name),
+            views=views, point_ids=point_ids, xyz=xyz, rgb=rgb,
+            overlap=covisibility_overlap([v.point_ids for v in views]),
+            origin=f"{model_dir.resolve().as_posix()} {image_dir.resolve().as_posix()}",
+        )
+
+    @classmethod
+    def from_megadepth(cls, root: Path, scene: str) -> SfmScene:
+        """MegaDepth as D2-Net preprocessed it (spec §5.1).
+
+        ``root/scene_info/<scene>.npz`` (``image_paths``, ``intrinsics``, ``poses`` 4x4
+        world→camera, ``points3D_id_to_2D``, ``overlap_matrix``), images at
+        ``root/<image_path>`` (or with the ``Undistorted_SfM/`` prefix stripped), points at
+        ``root/Undistorted_SfM/<scene>/sparse/points3D.bin`` or ``root/<scene>/sparse/``.
+        The npz holds Python dicts, so it is loaded with pickle: open only trusted files.
+        """
+        root = Path(root)
+        info_path = root / "scene_info" / f"{scene}.npz"
+        info = _load_scene_info(info_path)
+        points_path = next(
+            (p for p in (root / "Undistorted_SfM" / scene / "sparse" / "points3D.bin",
+                         root / scene / "sparse" / "points3D.bin") if p.is_file()), None)
+        if points_path is None:
+            raise DgclocError(f"no sparse/points3D.bin for scene {scene}", root)
+        point_ids, xyz, rgb = read_points3d_bin(points_path)
+        overlap_full = np.asarray(info["overlap_matrix"], np.float64)
+        keep, views = [], []
+        for i, rel in enumerate(info["image_paths"]):
+            if rel is None or info["intrinsics"][i] is None or info["poses"][i] is None:
+                continue
+            rel = str(rel)
+            path = root / rel
+            if not path.is_file() and rel.startswith("Undistorted_SfM/"):
+                path = root / rel[len("Undistorted_SfM/"):]
+            pose = np.asarray(info["poses"][i], np.float64)
+            obs = info["points3D_id_to_2D"][i]
+            views.append(SfmView(
+                name=rel.removeprefix("Undistorted_SfM/"),
+                path=path,
+                camera=None,
+                cam_from_world=Rigid3d(pose[:3, :3], pose[:3, 3]),
+                point_ids=np.unique(np.fromiter((int(k) for k in obs), np.int64, len(obs))),
+                intrinsics=np.asarray(info["intrinsics"][i], np.float64),
+            ))
+            keep.append(i)
+        if overlap_full.shape != (len(info["image_paths"]),) * 2:
+            raise DgclocError("overlap_matrix does not match image_paths", info_path)
+        sc = cls(scene, views, point_ids, xyz, rgb, overlap_full[np.ix_(keep, keep)],
+                 origin=info_path.resolve().as_posix())
+        for v in views:  # fail early on ids missing from points3D.bin
+            if len(v.point_ids) and not np.isin(v.point_ids, point_ids).all():
+                raise DgclocError(f"{v.name} observes 3D points missing from {points_path}",
+                                  info_path)
+        return sc
+
+
+def _load_scene_info(path: Path) -> dict:
+    if not path.is_file():
+        raise DgclocError("MegaDepth scene info not found", path)
+    try:
+        with np.load(path, allow_pickle=True) as npz:
+            info = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError) as err:
+        raise DgclocError(f"cannot read scene info ({err})", path) from None
+    missing = {"image_paths", "intrinsics", "poses", "points3D_id_to_2D", "overlap_matrix"}
+    missing -= set(info)
+    if missing:
+        raise DgclocError(f"scene info lacks {sorted(missing)}", path)
+    return info
+
+
+def read_points3d_bin(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ids, xyz, rgb) of a COLMAP ``points3D.bin``, ids sorted; tracks are skipped."""
+    path = Path(path)
+    data = path.read_bytes()
+    record = struct.Struct("<Q3d3BdQ")  # id, xyz, rgb, error, track length
+    try:
+        (n,) = struct.unpack_from("<Q", data, 0)
+        ids, xyz, rgb = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 3), np.uint8)
+        offset = 8
+        for k in range(n):
+            pid, x, y, z, r, g, b, _err, track = record.unpack_from(data, offset)
+            ids[k], xyz[k], rgb[k] = pid, (x, y, z), (r, g, b)
+            offset += record.size + 8 * track  # (image_id, point2D_idx) int32 pairs
+    except struct.error:
+        raise DgclocError("truncated or not a COLMAP points3D.bin", path) from None
+    if offset != len(data):
+        raise DgclocError(f"{len(data) - offset} trailing bytes: not a points3D.bin", path)
+    order = np.argsort(ids)
+    return ids[order], xyz[order], rgb[order]
+
+
+def covisibility_overlap(point_ids: list[np.ndarray]) -> np.ndarray:
+    """D2-Net MegaDepth overlap: ``ov[q, d]`` = |P_q ∩ P_d| / |P_q|; diagonal -1."""
+    lengths = np.array([len(p) for p in point_ids])
+    all_ids = np.concatenate(point_ids) if point_ids else np.zeros(0, np.int64)
+    _, cols = np.unique(all_ids, return_inverse=True)
+    rows = np.repeat(np.arange(len(point_ids)), lengths)
+    inc = scipy.sparse.csr_matrix(
+        (np.ones(len(rows), np.float32), (rows, cols.ravel())),
+        shape=(len(point_ids), int(cols.max()) + 1 if len(cols) else 0))
+    shared = np.asarray((inc @ inc.T).todense(), np.float64)
+    overlap = shared / np.maximum(lengths, 1)[:, None]
+    np.fill_diagonal(overlap, -1.0)
+    return overlap
+
+
+def select_pairs(
+    overlap: np.ndarray,
+    min_overlap: float = 0.35,
+    max_overlap: float = 1.0,
+    min_partners: int = 3,
+    max_partners: int = 10,
+    db_per_query: int = 1,
+    max_queries: int = 500,
+    seed: int = 0,
+) -> list[tuple[int, int]]:
+    """(query, db) view pairs as MegaDepth's preprocessing picks them (spec §5.1, §3.3).
+
+    Queries in a random order, at most ``max_queries``; each needs ``min_partners`` db
+    views with overlap in [min, max], keeps up to ``max_partners`` shuffled, and the first
+    ``db_per_query`` of those become pairs (1 = the reference's top-1 training pair).
+    """
+    rng = np.random.default_rng(seed)
+    pairs: list[tuple[int, int]] = []
+    n_queries = 0
+    for q in rng.permutation(len(overlap)):
+        if n_queries >= max_queries:
+            break
+        ok = (overlap[q] >= min_overlap) & (overlap[q] <= max_overlap)
+        ok[q] = False
+        partners = np.flatnonzero(ok)
+        if len(partners) < min_partners:
+            continue
+        n_queries += 1
+        partners = rng.permutation(partners)[:max_partners]
+        pairs.extend((int(q), int(d)) for d in partners[:db_per_query])
+    return pairs
+
+
+def align_points(
+    keypoints: np.ndarray, camera: Camera, cam_from_world: Rigid3d, xyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoint, point) index pairs tying a db image's points to its keypoints (spec §1.2):
+    projection with its own camera and pose (z > 0), mutual NN without threshold."""
+    _, valid = bearings_in_frame(cam_from_world, xyz)
+    valid_idx = np.flatnonzero(valid)
+    projected = camera.project(cam_from_world.transform(xyz[valid_idx]))
+    kp_idx, pt_idx = mutual_nearest_neighbours(np.asarray(keypoints, np.float64), projected)
+    return kp_idx, valid_idx[pt_idx]
+
+
+@dataclass(frozen=True)
+class SfmSampleConfig:
+    """Pair selection and sample construction; defaults follow the reference."""
+
+    min_overlap: float = 0.35
+    max_overlap: float = 1.0
+    min_partners: int = 3
+    max_partners: int = 10
+    db_per_query: int = 1
+    max_queries: int = 500
+    pair_seed: int = 0
+    gt_threshold: float = 0.001
+    min_points3d: int = 10  # fewer db points: the sample is empty (spec §1.4)
+    outlier_rate: tuple[float, float] | None = None  # e.g. (0.5, 0.5) for training (§1.7)
+    npts: tuple[int, int] = (100, 1024)
+    extract: ExtractConfig = field(default_factory=lambda: TRAIN_EXTRACT)
+
+
+class SfmSource:
+    """The (query, db) pairs of one or more SfM scenes as a finite, indexable sample source."""
+
+    def __init__(self, scenes: list[SfmScene], config: SfmSampleConfig | None = None):
+        self.scenes = list(scenes)
+        self.config = config or SfmSampleConfig()
+        c = self.config
+        self.pairs: list[tuple[int, int, int]] = [
+            (s, q, d)
+            for s, scene in enumerate(self.scenes)
+            for q, d in select_pairs(
+                scene.overlap, c.min_overlap, c.max_overlap, c.min_partners, c.max_partners,
+                c.db_per_query, c.max_queries, c.pair_seed)
+        ]
+        self._features: dict[tuple[int, int], tuple[Features, Camera]] = {}
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def describe(self) -> dict:
+        """What the samples depend on (stored in caches to refuse mixing sources)."""
+        config = asdict(self.config)
+        config["extract"] = asdict(self.config.extract)
+        return {"kind": "sfm", "scenes": [[s.name, s.origin] for s in self.scenes],
+                "config": config}
+
+    def view_features(self, scene_index: int, view_index: int) -> tuple[Features, Camera]:
+        """SIFT keypoints and colours of a view (computed once), and its camera."""
+        key = (scene_index, view_index)
+        if key not in self._features:
+            view = self.scenes[scene_index].views[view_index]
+            image = read_image_rgb(view.path)
+            h, w = image.shape[:2]
+            camera = view.camera
+            if camera is None:
+                k = view.intrinsics
+                camera = Camera("PINHOLE", w, h, (k[0, 0], k[1, 1], k[0, 2], k[1, 2]))
+            if (camera.width, camera.height) != (w, h):
+                raise DgclocError(
+                    f"image is {w}x{h} but its camera is {camera.width}x{camera.height}",
+                    view.path)
+            self._features[key] = (extract_sift(image, self.config.extract), camera)
+        return self._features[key]
+
+    def sample(self, index: int, seed: int = 0) -> MatchingSample | None:
+        """Pair ``index`` as a sample; None if the db image ties fewer than ``min_points3d``
+        points or outlier control (drawn with ``item_rng(seed, index)``) drops it."""
+        s, q, d = self.pairs[index]
+        scene = self.scenes[s]
+        qview, dview = scene.views[q], scene.views[d]
+        qfeat, qcam = self.view_features(s, q)
+        dfeat, dcam = self.view_features(s, d)
+        rows = scene.point_index(dview.point_ids)
+        _, pt = align_points(dfeat.keypoints, dcam, dview.cam_from_world, scene.xyz[rows])
+        rows = np.sort(rows[pt])  # point-id order, as the reference stores pts3d
+        if len(rows) < self.config.min_points3d:
+            return None
+        xyz = scene.xyz[rows]
+        bearings3d, _ = bearings_in_frame(dview.cam_from_world, xyz)
+        sample = MatchingSample(
+            name=f"{scene.name}:{qview.name}:{dview.name}",
+            keypoints2d=qfeat.keypoints,
+            bearings2d=qcam.bearings(qfeat.keypoints),
+            colors2d=qfeat.colors,
+            bearings3d=bearings3d,
+            colors3d=scene.rgb[rows],
+            xyz3d=xyz,
+            gt_pairs=ground_truth_pairs(
+                qfeat.keypoints, qcam, qview.cam_from_world, xyz, self.config.gt_threshold),
+            query_cam_from_world=qview.cam_from_world,
+            db_cam_from_world=dview.cam_from_world,
+            query_camera=qcam,
+        )
+        c = self.config
+        return maybe_control_outliers(sample, c.outlier_rate, c.npts, seed, index)
+
+
+def colmap_scene_from_images(image_dir: Path, work_dir: Path, seed: int = 0) -> SfmScene:
+    """Reconstruct a folder of photos with pycolmap (dgcloc.sfm) and load it as a scene."""
+    from ..sfm import reconstruct
+
+    image_dir = Path(image_dir)
+    model_dir = reconstruct(image_dir, Path(work_dir), seed=seed)
+    return SfmScene.from_colmap(model_dir, image_dir)

@@ -1,0 +1,410 @@
+"""Training the DGC-GNN matcher (spec §3): OT NLL + weighted BCE, Adam 1e-3, batch 8.
+
+Reproducibility is by construction: the sample order of epoch e is a permutation seeded by
+(seed, e) and each sample's outlier control by (seed, e, index), so a run resumed from any
+checkpoint continues the exact loss trajectory of an uninterrupted one. Several processes
+(``torchrun --nproc_per_node K``) split each global batch; every rank scales its loss so the
+averaged gradient equals the single-process gradient of the same global batch.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from ..errors import DgclocError
+from ..evaluation import matching_precision, reprojection_auc
+from ..io.atomic import atomic_path, write_text_atomic
+from ..localize import confs as pnp_confs
+from ..localize import estimate_pose
+from ..model import DGCGNN, DGCGNNConfig, save_matcher
+from ..model.losses import classifier_loss, ot_loss
+from .cache import CachedSampleDataset, SyntheticDataset, make_source
+from .samples import MatchingSample
+
+CLASSIFIER_LABEL_THRESHOLD = 0.01  # spec §3.1: reprojection error in normalised coordinates
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on; saved in every checkpoint."""
+
+    output: str = "outputs/train"
+    train_caches: list[str] = field(default_factory=list)
+    val_caches: list[str] = field(default_factory=list)
+    synthetic_per_epoch: int = 0  # on-the-fly renders added to every training epoch
+    synthetic_textures: list[str] = field(default_factory=list)
+    model: dict = field(default_factory=dict)  # DGCGNNConfig overrides
+    lr: float = 1e-3
+    batch_size: int = 8
+    epochs: int = 50
+    max_steps: int | None = None
+    seed: int = 93
+    outlier_rate: tuple[float, float] = (0.5, 0.5)
+    npts: tuple[int, int] = (100, 1024)
+    checkpoint_every: int = 50  # steps between resumable checkpoints
+    num_threads: int | None = None
+    device: str = "auto"
+
+    @classmethod
+    def from_file(cls, path: Path, **overrides) -> TrainConfig:
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise DgclocError("file not found", path) from None
+        except json.JSONDecodeError as err:
+            raise DgclocError(f"not valid JSON ({err})", path) from None
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise DgclocError(f"unknown training options {sorted(unknown)}", path)
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**data)
+
+
+@dataclass
+class StepRecord:
+    epoch: int
+    step: int
+    loss: float
+    ot_loss: float
+    cls_loss: float
+    samples: int
+    samples_per_s: float
+
+
+def _rank_world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        return torch.device("cpu")
+    return torch.device(name)
+
+
+def classifier_labels(item: dict, candidates: torch.Tensor) -> torch.Tensor:
+    """1 where the candidate's 3D point reprojects within 0.01 of its 2D bearing (GT pose)."""
+    if len(candidates) == 0:
+        return torch.zeros(0)
+    xyz = item["xyz3d"][candidates[:, 0].cpu()]
+    cam = xyz @ item["query_R"].T + item["query_t"]
+    proj = cam[:, :2] / cam[:, 2:].clamp_min(1e-12)
+    err = (proj - item["pts2d"][candidates[:, 1].cpu()].double()).norm(dim=1)
+    return ((err < CLASSIFIER_LABEL_THRESHOLD) & (cam[:, 2] > 0)).float()
+
+
+def sample_loss(model: DGCGNN, item: dict, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """(total, OT, classifier) loss of one sample (spec §3.1)."""
+    out = model(*(item[k].to(device) for k in ("pts2d", "color2d", "pts3d", "color3d")))
+    l_ot = ot_loss(out["log_scores"], item["mask"].to(device))
+    labels = classifier_labels(item, out["candidates"]).to(device)
+    l_cls = classifier_loss(out["cls_logits"], labels)
+    return l_ot + l_cls, l_ot, l_cls
+
+
+class Trainer:
+    """One training run in ``cfg.output``: checkpoints, logs and curves live there."""
+
+    def __init__(self, cfg: TrainConfig, console: Console | None = None):
+        self.cfg = cfg
+        self.rank, self.world = _rank_world()
+        self.console = console or Console()
+        self.out = Path(cfg.output)
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
+        if cfg.batch_size % self.world:
+            raise DgclocError(f"batch size {cfg.batch_size} must divide by {self.world} ranks")
+        self.device = _device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        self.model = DGCGNN(DGCGNNConfig(**cfg.model)).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.train_sets = self._train_sets()
+        self.val_sets = [CachedSampleDataset(Path(p), (0.0, 1.0), (10, 1024), cfg.seed)
+                         for p in cfg.val_caches]
+        self.epoch, self.batch_index, self.step = 0, 0, 0
+        self.best_val = math.inf
+        self.history: list[dict] = []
+        self.val_history: list[dict] = []
+
+    def _train_sets(self) -> list:
+        cfg = self.cfg
+        sets: list = [CachedSampleDataset(Path(p), tuple(cfg.outlier_rate), tuple(cfg.npts),
+                                          cfg.seed) for p in cfg.train_caches]
+        if cfg.synthetic_per_epoch:
+            if not cfg.synthetic_textures:
+                raise DgclocError("synthetic_per_epoch needs synthetic_textures (a photo folder)")
+            source = make_source("synthetic", textures=[Path(t) for t in cfg.synthetic_textures])
+            sets.append(SyntheticDataset(source, cfg.synthetic_per_epoch, cfg.seed,
+                                         tuple(cfg.outlier_rate), tuple(cfg.npts)))
+        if not sets:
+            raise DgclocError("no training data: give train_caches or synthetic_per_epoch")
+        return sets
+
+    # ---- data order -------------------------------------------------------------------
+    def _epoch_items(self, epoch: int) -> list[tuple[int, int]]:
+        """(dataset, index) pairs of one epoch, shuffled by (seed, epoch)."""
+        items = [(d, i) for d, ds in enumerate(self.train_sets) for i in range(len(ds))]
+        order = np.random.default_rng([self.cfg.seed, epoch]).permutation(len(items))
+        return [items[k] for k in order]
+
+    def _load_items(self, refs: Sequence[tuple[int, int]], epoch: int) -> list[dict]:
+        out = []
+        for d, i in refs:
+            self.train_sets[d].set_epoch(epoch)
+            item = self.train_sets[d][i]
+            if item is not None:
+                out.append(item)
+        return out
+
+    # ---- checkpoints ------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "format": "dgcloc-train", "config": asdict(self.cfg),
+            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "epoch": self.epoch, "batch_index": self.batch_index, "step": self.step,
+            "best_val": self.best_val, "history": self.history, "val_history": self.val_history,
+        }
+
+    def save(self, name: str) -> Path:
+        path = self.out / name
+        if self.rank == 0:
+            with atomic_path(path) as tmp:
+                torch.save(self.state(), tmp)
+        return path
+
+    def resume(self, path: Path) -> None:
+        path = Path(path)
+        if not path.exists():
+            raise DgclocError("checkpoint not found", path)
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=False)
+        except Exception as err:  # a truncated or foreign file
+            raise DgclocError(f"cannot read training checkpoint ({err})", path) from None
+        if state.get("format") != "dgcloc-train":
+            raise DgclocError("not a dgcloc training checkpoint", path)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.epoch, self.batch_index, self.step = (state[k] for k in ("epoch", "batch_index",
+                                                                      "step"))
+        self.best_val, self.history, self.val_history = (
+            state["best_val"], state["history"], state["val_history"])
+
+    # ---- loop -------------------------------------------------------------------------
+    def train_step(self, items: list[dict], n_global: int) -> tuple[float, float, float]:
+        """One optimiser step on this rank's share of a global batch of ``n_global`` items."""
+        self.model.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        totals = torch.zeros(3, dtype=torch.float64)
+        scale = self.world / max(n_global, 1)  # DDP averages over ranks
+        for item in items:
+            loss, l_ot, l_cls = sample_loss(self.model, item, self.device)
+            (loss * scale).backward()
+            totals += torch.tensor([loss.item(), l_ot.item(), l_cls.item()], dtype=torch.float64)
+        if self.world > 1:
+            for p in self.model.parameters():
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                dist.all_reduce(p.grad)
+                p.grad /= self.world
+            dist.all_reduce(totals)
+        self.optimizer.step()
+        return tuple((totals / max(n_global, 1)).tolist())
+
+    def _global_count(self, n_local: int) -> int:
+        if self.world == 1:
+            return n_local
+        t = torch.tensor([n_local])
+        dist.all_reduce(t)
+        return int(t.item())
+
+    def fit(self, progress: bool = True) -> dict:
+        cfg = self.cfg
+        self.out.mkdir(parents=True, exist_ok=True)
+        steps_per_epoch = len(self._epoch_items(0)) // cfg.batch_size
+        if steps_per_epoch == 0:
+            raise DgclocError(f"fewer training samples than one batch ({cfg.batch_size})")
+        total = cfg.max_steps or steps_per_epoch * cfg.epochs
+        bar = Progress(TextColumn("[bold]train"), BarColumn(), TextColumn("{task.completed}/"
+                       "{task.total} steps"), TextColumn("{task.fields[info]}"),
+                       TimeRemainingColumn(), console=self.console,
+                       disable=not progress or self.rank != 0)
+        with bar:
+            task = bar.add_task("train", total=total, completed=self.step, info="")
+            while self.epoch < cfg.epochs and self.step < total:
+                refs = self._epoch_items(self.epoch)
+                while self.batch_index < steps_per_epoch and self.step < total:
+                    t0 = time.perf_counter()
+                    batch = refs[self.batch_index * cfg.batch_size:
+                                 (self.batch_index + 1) * cfg.batch_size]
+                    share = len(batch) // self.world
+                    mine = self._load_items(batch[self.rank * share:(self.rank + 1) * share],
+                                            self.epoch)
+                    n_global = self._global_count(len(mine))
+                    self.batch_index += 1
+                    if n_global == 0:
+                        continue
+                    loss, l_ot, l_cls = self.train_step(mine, n_global)
+                    self.step += 1
+                    dt = time.perf_counter() - t0
+                    rec = StepRecord(self.epoch, self.step, loss, l_ot, l_cls, n_global,
+                                     n_global / dt)
+                    self.history.append(asdict(rec))
+                    bar.update(task, completed=self.step,
+                               info=f"loss {loss:.3f}  {rec.samples_per_s:.1f} samples/s")
+                    if self.step % cfg.checkpoint_every == 0:
+                        self.save("last.ckpt")
+                        self.write_logs()
+                if self.batch_index >= steps_per_epoch:
+                    self.end_epoch()
+        self.save("last.ckpt")
+        self.write_logs()
+        return self.summary()
+
+    def end_epoch(self) -> None:
+        metrics = self.validate() if self.val_sets else {}
+        metrics.update(epoch=self.epoch, step=self.step)
+        self.val_history.append(metrics)
+        self.epoch += 1
+        self.batch_index = 0
+        val_loss = metrics.get("loss", math.inf)
+        if self.val_sets and val_loss < self.best_val:
+            self.best_val = val_loss
+            self.save("best.ckpt")
+            if self.rank == 0:
+                save_matcher(self.model, self.out / "best_weights.pt")
+        self.save("last.ckpt")
+        self.write_logs()
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Val loss and matching metrics (spec §4): reprojection AUC@1/5/10 px, precision P."""
+        self.model.eval()
+        losses, errors, inliers, matches = [], [], [], []
+        for ds in self.val_sets:
+            ds.set_epoch(0)
+            for i in range(len(ds)):
+                sample = ds.sample(i)
+                if sample is None:
+                    errors.append(math.inf)
+                    inliers.append(0)
+                    matches.append(0)
+                    continue
+                item = ds[i]
+                losses.append(sample_loss(self.model, item, self.device)[0].item())
+                metrics = pose_metrics(self.model, sample, item, self.device)
+                errors.append(metrics["reprojection_error_px"])
+                inliers.append(metrics["num_inliers"])
+                matches.append(metrics["num_matches"])
+        auc = reprojection_auc(errors, (1, 5, 10))
+        return {
+            "loss": float(np.mean(losses)) if losses else math.inf,
+            "auc@1": auc[1], "auc@5": auc[5], "auc@10": auc[10],
+            "precision": matching_precision(inliers, matches),
+            "n_samples": len(errors),
+        }
+
+    # ---- logs -------------------------------------------------------------------------
+    def write_logs(self) -> None:
+        if self.rank != 0:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.history:
+            with atomic_path(self.out / "train_log.csv") as tmp, open(tmp, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(self.history[0]))
+                writer.writeheader()
+                writer.writerows(self.history)
+        write_text_atomic(self.out / "log.json", json.dumps(
+            {"config": asdict(self.cfg), "train": self.history, "val": self.val_history},
+            indent=1, default=_json_default))
+        plot_curves(self.history, self.val_history, self.out / "curves.png")
+
+    def summary(self) -> dict:
+        last = self.val_history[-1] if self.val_history else {}
+        return {"steps": self.step, "epochs": self.epoch, "best_val_loss": self.best_val,
+                "last_train_loss": self.history[-1]["loss"] if self.history else None,
+                "last_val": last, "output": str(self.out)}
+
+
+def _json_default(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return str(obj)
+
+
+def pose_metrics(model: DGCGNN, sample: MatchingSample, item: dict,
+                 device: torch.device) -> dict:
+    """Matches → PnP (DGC-GNN protocol) → mean pixel reprojection error of the GT matches."""
+    out = model(*(item[k].to(device) for k in ("pts2d", "color2d", "pts3d", "color3d")))
+    m = out["matches"].cpu().numpy()
+    res = estimate_pose(sample.name, sample.keypoints2d[m[:, 1]], sample.xyz3d[m[:, 0]],
+                        sample.query_camera, pnp_confs["dgcgnn"])
+    err = math.inf
+    if res.success and len(sample.gt_pairs):
+        cam = res.cam_from_world.transform(sample.xyz3d[sample.gt_pairs[:, 0]])
+        if np.all(cam[:, 2] > 0):
+            proj = sample.query_camera.project(cam)
+            err = float(np.linalg.norm(proj - sample.keypoints2d[sample.gt_pairs[:, 1]],
+                                       axis=1).mean())
+    return {"reprojection_error_px": err, "num_inliers": res.num_inliers,
+            "num_matches": res.num_matches}
+
+
+def plot_curves(history: list[dict], val_history: list[dict], path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), dpi=100)
+    ax1, ax2 = fig.subplots(1, 2)
+    if history:
+        steps = [h["step"] for h in history]
+        for key in ("loss", "ot_loss", "cls_loss"):
+            values = np.array([h[key] for h in history])
+            k = max(1, len(values) // 50)
+            smooth = np.convolve(values, np.ones(k) / k, mode="valid")
+            ax1.plot(steps[k - 1:], smooth, label=key)
+    val = [v for v in val_history if "loss" in v and math.isfinite(v["loss"])]
+    if val:
+        ax1.plot([v["step"] for v in val], [v["loss"] for v in val], "o-", label="val loss")
+        for key in ("auc@1", "auc@5", "auc@10"):
+            ax2.plot([v["step"] for v in val], [v[key] for v in val], "o-", label=key)
+    for ax, ylabel in ((ax1, "loss"), (ax2, "val reprojection AUC (%)")):
+        ax.set_xlabel("step")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        if ax.get_lines():
+            ax.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+
+
+def main(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -> dict:
+    """Train (or resume), from a single process or under ``torchrun``."""
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    try:
+        trainer = Trainer(cfg)
+        if resume is not None:
+            trainer.resume(resume)
+        return trainer.fit(progress)
+    finally:
+        if distributed and dist.is_initialized():
+            dist.destroy_process_group()
