@@ -218,10 +218,13 @@ class Trainer:
             loss, l_ot, l_cls = sample_loss(self.model, item, self.device)
             (loss * scale).backward()
             totals += torch.tensor([loss.item(), l_ot.item(), l_cls.item()], dtype=torch.float64)
+        for p in self.model.parameters():
+            # A module no sample used (e.g. cluster attention on small groups) gets a zero
+            # gradient, so Adam treats it the same whatever the number of processes.
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
         if self.world > 1:
             for p in self.model.parameters():
-                if p.grad is None:
-                    p.grad = torch.zeros_like(p)
                 dist.all_reduce(p.grad)
                 p.grad /= self.world
             dist.all_reduce(totals)

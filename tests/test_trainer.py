@@ -1,0 +1,81 @@
+"""Training: loss goes down, resume is exact, two processes equal one (torchrun, gloo)."""
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+
+from dgcloc.demo import DEMO_IMAGES
+from dgcloc.training.cache import main as build_cache
+from dgcloc.training.trainer import TrainConfig, Trainer
+
+
+@pytest.fixture(scope="module")
+def caches(tmp_path_factory):
+    root = tmp_path_factory.mktemp("samples")
+    train = build_cache("synthetic", root / "train.h5", n=8, seed=0, textures=[DEMO_IMAGES],
+                        progress=False)
+    val = build_cache("synthetic", root / "val.h5", n=2, seed=1, textures=[DEMO_IMAGES],
+                      progress=False)
+    return train, val
+
+
+def config(tmp_path, caches, **kw) -> TrainConfig:
+    train, val = caches
+    base = dict(output=str(tmp_path / "run"), train_caches=[str(train)], val_caches=[str(val)],
+                batch_size=4, epochs=100, npts=(20, 192), checkpoint_every=1000, seed=3,
+                num_threads=1)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def losses(trainer: Trainer) -> list[float]:
+    return [h["loss"] for h in trainer.history]
+
+
+def test_loss_decreases_when_overfitting(tmp_path, caches):
+    trainer = Trainer(config(tmp_path, caches, max_steps=24, val_caches=[]))
+    trainer.fit(progress=False)
+    first, last = np.mean(losses(trainer)[:4]), np.mean(losses(trainer)[-4:])
+    assert last < first - 0.05, (first, last)
+    assert (tmp_path / "run" / "curves.png").exists()
+    assert (tmp_path / "run" / "train_log.csv").read_text().count("\n") == 25
+
+
+def test_resume_continues_the_exact_trajectory(tmp_path, caches):
+    full = Trainer(config(tmp_path / "a", caches, max_steps=6))
+    full.fit(progress=False)
+    part = Trainer(config(tmp_path / "b", caches, max_steps=3))
+    part.fit(progress=False)  # stops mid-epoch 1 (2 steps per epoch)
+    resumed = Trainer(config(tmp_path / "b", caches, max_steps=6))
+    resumed.resume(tmp_path / "b" / "run" / "last.ckpt")
+    resumed.fit(progress=False)
+    assert losses(resumed) == losses(full)
+    assert [v["loss"] for v in resumed.val_history] == [v["loss"] for v in full.val_history]
+    assert (tmp_path / "a" / "run" / "best_weights.pt").exists()
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_match_one(tmp_path, caches):
+    single = Trainer(config(tmp_path / "single", caches, max_steps=3, val_caches=[]))
+    single.fit(progress=False)
+    cfg = config(tmp_path / "ddp", caches, max_steps=3, val_caches=[])
+    cfg_path = tmp_path / "cfg.json"
+    cfg_path.write_text(json.dumps(asdict(cfg)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+         "--master_port", "29517", "-m", "dgcloc.cli", "train", "--config", str(cfg_path)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    log = json.loads((tmp_path / "ddp" / "run" / "log.json").read_text())
+    ddp = [h["loss"] for h in log["train"]]
+    # The first step is equal to float rounding; later steps differ by the order in which
+    # gradients were summed, amplified by Adam (measured: 1.6e-4 relative at step 3).
+    np.testing.assert_allclose(ddp[0], losses(single)[0], rtol=1e-6)
+    np.testing.assert_allclose(ddp, losses(single), rtol=1e-3)
