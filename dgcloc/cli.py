@@ -464,6 +464,43 @@ def train(
     console.print_json(data=summary)
 
 
+@app.command("evaluate-matching")
+def evaluate_matching(
+    samples: Annotated[list[Path], typer.Option(help="Sample cache(s) from `dgcloc train-data`.")],
+    output: Annotated[Path, typer.Option(help="Folder for matching.json/.md (+ sweep plot).")],
+    weights: Annotated[
+        list[Path] | None, typer.Option(help="DGC-GNN weights to evaluate. Repeatable.")
+    ] = None,
+    untrained: Annotated[bool, typer.Option(help="Add the untrained model (seed 0).")] = False,
+    oracle: Annotated[bool, typer.Option(help="Add the Oracle (ground-truth matches).")] = True,
+    sweep: Annotated[bool, typer.Option(help="Outlier-sensitivity sweep (ratios 1 … 0).")] = False,
+    bf16: Bf16 = False,
+):
+    """The 2D-3D matching benchmark: reprojection AUC@1/5/10 px, precision, pose quantiles."""
+    import torch
+
+    from . import evaluate_matching as em
+    from .model import DGCGNN, load_matcher
+    from .training.cache import read_samples
+
+    data = [s for path in samples for s in read_samples(path)]
+    fns: dict[str, em.MatchFn] = {}
+    if oracle:
+        fns["Oracle"] = em.oracle
+    for w in weights or []:
+        fns[f"DGC-GNN ({w.stem})"] = em.dgcgnn(load_matcher(w), bf16)
+    if untrained:
+        torch.manual_seed(0)
+        fns["DGC-GNN (untrained)"] = em.dgcgnn(DGCGNN().eval(), bf16)
+    if not fns:
+        raise DgclocError("nothing to evaluate: give --weights, --untrained or --oracle")
+    results = [em.evaluate(name, data, fn) for name, fn in fns.items()]
+    sweep_results = em.outlier_sweep(data, fns) if sweep else None
+    em.write_results(output, results, sweep_results)
+    console.print(em.markdown_table(results), highlight=False, markup=False)
+    console.print(f"results: {output / 'matching.md'}")
+
+
 @app.command("matchers")
 def list_matchers():
     """List the available matchers."""
