@@ -236,6 +236,23 @@ def mutual_nearest_neighbours(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray,
     return i.astype(np.int64), a_to_b[i].astype(np.int64)
 
 
+def align_to_keypoints(
+    keypoints: np.ndarray, camera: Camera, cam_from_world: Rigid3d, xyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tie an image's 3D points to its own keypoints (spec §1.2): project them with its camera
+    and pose (z > 0 kept), mutual nearest neighbour without threshold.
+
+    Returns keypoint indices, point indices (into ``xyz``) and their distance in pixels.
+    """
+    points_cam = cam_from_world.transform(xyz)
+    valid = np.flatnonzero(points_cam[:, 2] > 0)
+    projected = camera.project(points_cam[valid])
+    keypoints = np.asarray(keypoints, np.float64)
+    kp_idx, j = mutual_nearest_neighbours(keypoints, projected)
+    error = np.linalg.norm(keypoints[kp_idx] - projected[j], axis=1)
+    return kp_idx, valid[j], error
+
+
 def build_map(
     rec: pycolmap.Reconstruction,
     feature_path: Path,
@@ -284,12 +301,8 @@ def build_map(
             keypoints = np.zeros((0, 2), np.float32)
         else:
             keypoints = read_features(feature_path, im.name, with_descriptors=False).keypoints
-        points_cam = cam_from_world.transform(xyz[observed])
-        in_front = points_cam[:, 2] > 0
-        observed, points_cam = observed[in_front], points_cam[in_front]
-        projected = camera.project(points_cam)
-        kp_idx, obs_idx = mutual_nearest_neighbours(keypoints, projected)
-        error = np.linalg.norm(keypoints[kp_idx] - projected[obs_idx], axis=1)
+        kp_idx, obs_idx, error = align_to_keypoints(
+            keypoints, camera, cam_from_world, xyz[observed])
         if max_align_px is not None:
             close = error <= max_align_px
             kp_idx, obs_idx, error = kp_idx[close], obs_idx[close], error[close]

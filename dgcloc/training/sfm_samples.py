@@ -30,7 +30,7 @@ from ..errors import DgclocError
 from ..features import ExtractConfig, extract_sift, read_image_rgb
 from ..geometry import Camera, Rigid3d
 from ..io.features import Features
-from ..scene_map import mutual_nearest_neighbours, read_model
+from ..scene_map import align_to_keypoints, read_model
 from .samples import (
     MatchingSample,
     bearings_in_frame,
@@ -238,13 +238,10 @@ def select_pairs(
 def align_points(
     keypoints: np.ndarray, camera: Camera, cam_from_world: Rigid3d, xyz: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(keypoint, point) index pairs tying a db image's points to its keypoints (spec §1.2):
-    projection with its own camera and pose (z > 0), mutual NN without threshold."""
-    _, valid = bearings_in_frame(cam_from_world, xyz)
-    valid_idx = np.flatnonzero(valid)
-    projected = camera.project(cam_from_world.transform(xyz[valid_idx]))
-    kp_idx, pt_idx = mutual_nearest_neighbours(np.asarray(keypoints, np.float64), projected)
-    return kp_idx, valid_idx[pt_idx]
+    """(keypoint, point) index pairs tying a db image's points to its keypoints (spec §1.2),
+    exactly as the localization map does (:func:`dgcloc.scene_map.align_to_keypoints`)."""
+    kp_idx, pt_idx, _ = align_to_keypoints(keypoints, camera, cam_from_world, xyz)
+    return kp_idx, pt_idx
 
 
 @dataclass(frozen=True)
