@@ -501,6 +501,36 @@ def evaluate_matching(
     console.print(f"results: {output / 'matching.md'}")
 
 
+weights_app = typer.Typer(help="DGC-GNN weights: import the authors' checkpoint.",
+                          no_args_is_help=True)
+app.add_typer(weights_app, name="weights")
+
+
+@weights_app.command("import")
+def weights_import(
+    src: Annotated[Path, typer.Argument(help="The authors' Lightning checkpoint (best.ckpt).")],
+    dst: Annotated[Path, typer.Argument(help="dgcloc weights file to write.")],
+):
+    """Convert an authors' checkpoint without pytorch_lightning and without running its code."""
+    from .model import import_authors_checkpoint
+
+    cfg = import_authors_checkpoint(src, dst)
+    console.print(f"weights: {dst} (att_layers {list(cfg.att_layers)}, colour {cfg.use_color})")
+
+
+@app.command()
+def bench(
+    output: Annotated[Path | None, typer.Option(help="Write the results as JSON.")] = None,
+    sizes: Annotated[list[int] | None, typer.Option(help="N = M sizes. Repeatable.")] = None,
+    runs: Annotated[int, typer.Option(help="Timed runs per setting (median).")] = 20,
+    threads: Annotated[int, typer.Option(help="CPU threads.")] = 2,
+):
+    """Time each DGC-GNN stage at N = M points, float32 and bfloat16, with peak memory."""
+    from .model import bench as bench_module
+
+    bench_module.main(output, sizes=tuple(sizes or (256, 512, 1024)), runs=runs, threads=threads)
+
+
 @app.command("matchers")
 def list_matchers():
     """List the available matchers."""

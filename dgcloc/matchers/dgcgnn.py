@@ -50,7 +50,7 @@ class DGCGNNMatcher:
 
     def __init__(self, weights: str | Path | None = None, merge: str = "after",
                  threshold: float = 0.5, bf16: bool = False, **options):
-        from ..model import load_matcher
+        from .. import load_matcher
 
         self.conf = DGCGNNMatcherConfig(
             weights=Path(weights) if weights is not None else None, merge=merge,
