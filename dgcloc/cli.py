@@ -381,14 +381,16 @@ def report(
 def demo(
     workdir: Workdir = Path("outputs/demo"),
     matcher: Annotated[
-        list[str] | None, typer.Option(help="Matchers to compare (default: sift-nn).")
+        list[str] | None,
+        typer.Option(help="Matchers to compare (default: sift-nn and, with shipped weights, "
+                          "dgcgnn)."),
     ] = None,
     topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
 ):
     """Run everything on the bundled Sacré-Cœur photos, leave-one-out, and report."""
     from . import demo as demo_module
 
-    demo_module.main(workdir, matcher or ["sift-nn"], topk, console=console)
+    demo_module.main(workdir, matcher, topk, console=console)
 
 
 data_app = typer.Typer(help="Benchmark datasets: check what is present.", no_args_is_help=True)

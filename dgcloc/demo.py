@@ -20,7 +20,7 @@ from . import features as extract_stage
 from . import matchers, scene_map
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import camera_center
-from .io.atomic import atomic_path
+from .io.atomic import atomic_path, write_text_atomic
 from .io.features import open_h5, read_features, read_features_many
 from .io.matches import write_query_matches
 from .io.text import write_pairs
@@ -28,7 +28,7 @@ from .localize import PnPConfig, estimate_pose
 from .match import match_query, points_by_id, query_view
 from .pairs import retrieval_pairs
 from .pipeline import RunConfig, holdout_queries, run_facts, write_pose_outputs
-from .report import print_report, write_report
+from .report import comparison_table, print_report, write_report
 from .sfm import reconstruct
 
 DEMO_IMAGES = Path(__file__).parent / "data" / "sacre_coeur"
@@ -40,14 +40,22 @@ def scene_scale(cam_centers: np.ndarray) -> float:
     return float(np.median(np.linalg.norm(cam_centers - cam_centers.mean(0), axis=1)))
 
 
+def default_matchers() -> list[str]:
+    """DGC-GNN with the SIFT baseline beside it when its weights ship; else the baseline."""
+    from . import DEFAULT_WEIGHTS
+
+    return ["dgcgnn", "sift-nn"] if DEFAULT_WEIGHTS.exists() else ["sift-nn"]
+
+
 def main(
     workdir: Path = Path("outputs/demo"),
-    matchers_to_run: Sequence[str] = ("sift-nn",),
+    matchers_to_run: Sequence[str] | None = None,
     topk: int = 10,
     progress: bool = True,
     console: Console | None = None,
 ) -> dict[str, Path]:
     console = console or Console()
+    matchers_to_run = list(matchers_to_run or default_matchers())
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -83,9 +91,11 @@ def main(
     pnp = PnPConfig()
     outputs: dict[str, Path] = {}
     evaluations = {}
-    for matcher_name in matchers_to_run:
+    for rank, matcher_name in enumerate(matchers_to_run):
         matcher = matchers.create(matcher_name)
-        sub = workdir if len(matchers_to_run) == 1 else workdir / matcher_name
+        # The first matcher's files go to the work directory itself (poses.txt, report.json),
+        # the others' to a folder each.
+        sub = workdir if rank == 0 else workdir / matcher_name
         sub.mkdir(parents=True, exist_ok=True)
         t_match = t_loc = 0.0
         results = []
@@ -126,6 +136,18 @@ def main(
         )
         outputs.update({f"{matcher_name}:{k}": v for k, v in paths.items()})
         outputs[f"{matcher_name}:poses"] = poses_path
+    if len(evaluations) > 1:
+        table = comparison_table(evaluations, UNITS)
+        write_text_atomic(workdir / "comparison.md", f"# Sacré-Cœur leave-one-out\n\n{table}")
+        console.print("\n[bold]side by side[/] (hloc protocol: camera-centre error, "
+                      "failures count as ∞)")
+        for name, ev in evaluations.items():
+            console.print(
+                f"  {name:10s} localized {ev.hloc.n_localized}/{ev.hloc.n_queries}, median "
+                f"{ev.hloc.median_translation:.4g} {UNITS} / {ev.hloc.median_rotation_deg:.3g}°, "
+                f"recall {100 * ev.hloc.recall[ev.thresholds[1]]:.0f} % at "
+                f"{ev.thresholds[1].label(UNITS)}")
+        outputs["comparison"] = workdir / "comparison.md"
     console.print(f"[bold green]outputs[/] in {workdir.resolve()}:")
     for key, path in outputs.items():
         console.print(f"  {key:20s} {path}")
