@@ -326,7 +326,7 @@ def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map
     cams = read_query_list(queries)
     smap = SceneMap.load(map_path)
     results = localize_all(feature_path, smap, matches, cams, pnp)
-    poses, _ = write_pose_outputs(workdir, results, pnp)
+    poses, _ = write_pose_outputs(workdir, results, pnp, cams)
     console.print(f"localized {sum(r.success for r in results)} / {len(results)} → {poses}")
     if gt is not None:
         ev = evaluate_poses({r.name: r.cam_from_world for r in results}, read_poses(gt),
@@ -337,9 +337,19 @@ def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map
 
 @app.command()
 def report(
-    poses: Annotated[Path, typer.Option(help="Estimated poses (hloc results format).")],
-    gt: Annotated[Path, typer.Option(help="Ground-truth poses (hloc results format).")],
     output: Annotated[Path, typer.Option(help="Folder for report.json/.md/.png.")],
+    poses: Annotated[
+        Path | None, typer.Option(help="Estimated poses (hloc results format).")
+    ] = None,
+    gt: Annotated[Path | None, typer.Option(help="Ground-truth poses (hloc format).")] = None,
+    run: Annotated[
+        list[str] | None,
+        typer.Option(help="Across scenes: NAME=WORKDIR of a finished run. Repeatable."),
+    ] = None,
+    reference: Annotated[
+        Path | None, typer.Option(help="JSON {method: {scene: 'cm / deg'}} of reported rows.")
+    ] = None,
+    pictures: Annotated[int, typer.Option(help="Match pictures per scene (across scenes).")] = 2,
     queries: Annotated[
         Path | None, typer.Option(help="Evaluate these queries (default: all in --gt).")
     ] = None,
@@ -355,6 +365,21 @@ def report(
     ] = None,
 ):
     """Errors under both protocols (hloc and GoMatch/DGC-GNN), recall, tables and plots."""
+    if run:
+        from .scenes_report import write_scenes_report
+
+        runs = {}
+        for item in run:
+            name, sep, path = item.partition("=")
+            if not sep:
+                raise DgclocError(f"--run takes NAME=WORKDIR, got {item!r}")
+            runs[name] = Path(path)
+        md = write_scenes_report(runs, output, title=title, reference=reference,
+                                 pictures_per_scene=pictures)
+        console.print(f"report: {md}")
+        return
+    if poses is None or gt is None:
+        raise DgclocError("give --poses and --gt (one run) or --run NAME=WORKDIR (several)")
     from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
     from .io.text import read_poses
     from .report import print_report, write_report

@@ -115,7 +115,7 @@ def main(
                     cameras[name], pnp,
                 ))
                 t_loc += time.perf_counter() - t
-        poses_path, _ = write_pose_outputs(sub, results, pnp)
+        poses_path, _ = write_pose_outputs(sub, results, pnp, cameras)
         stage_times = {**timings, "match": t_match, "localize": t_loc}
         evaluation = evaluate_poses(
             {r.name: r.cam_from_world for r in results}, gt, names, DEFAULT_THRESHOLDS

@@ -117,10 +117,12 @@ def localize_all(
     return results
 
 
-def write_pose_outputs(workdir: Path, results: Sequence[PoseResult], conf: PnPConfig):
+def write_pose_outputs(workdir: Path, results: Sequence[PoseResult], conf: PnPConfig,
+                       cameras: Mapping[str, Camera]):
     poses_path, log_path = workdir / "poses.txt", workdir / "poses_log.json"
     write_poses(poses_path, {r.name: r.cam_from_world for r in results if r.success})
-    log = {"pnp": asdict(conf), "queries": [r.log_record() for r in results]}
+    records = [{**r.log_record(), "camera": asdict(cameras[r.name])} for r in results]
+    log = {"pnp": asdict(conf), "queries": records}
     write_text_atomic(log_path, json.dumps(log, indent=2))
     return poses_path, log_path
 
@@ -265,11 +267,12 @@ def run_scene(
 
     t = time.perf_counter()
     results = localize_all(feature_path, smap, matches_path, query_cams, conf.pnp, progress)
-    poses_path, log_path = write_pose_outputs(workdir, results, conf.pnp)
+    poses_path, log_path = write_pose_outputs(workdir, results, conf.pnp, query_cams)
     timings["localize"] = time.perf_counter() - t
 
     title = title or f"dgcloc localize ({conf.matcher}, top-{conf.topk})"
     extra = run_facts(smap, map_path, results, conf)
+    extra["images"] = str(scene.images.resolve())
     report_path = workdir / "report.json"
     if scene.gt:
         evaluation = evaluate_poses(

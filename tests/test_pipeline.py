@@ -1,7 +1,9 @@
 """End-to-end runs on real photos (marked slow; CI runs them too)."""
 
 import json
+import re
 
+import matplotlib.image as mpimg
 import numpy as np
 import pytest
 from conftest import shared_path
@@ -9,6 +11,7 @@ from conftest import shared_path
 from dgcloc import demo
 from dgcloc.io.text import read_poses
 from dgcloc.pipeline import run
+from dgcloc.scenes_report import write_scenes_report
 
 
 @pytest.mark.slow
@@ -37,6 +40,19 @@ def test_generic_scene_holdout_run_and_stage_reuse(tmp_path):
     assert (work / "pairs-query.txt").read_text() == "01.jpg 03.jpg"
     run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False)
     assert len((work / "pairs-query.txt").read_text().split("\n")) == 3
+
+    # The across-scenes report opens with the comparison table and embeds its pictures.
+    md = write_scenes_report({"maupertuis": work, "again": work}, tmp_path / "rep")
+    text = md.read_text()
+    assert text.splitlines()[4].startswith("| method | maupertuis | again |")
+    pictures = re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)
+    assert "error_curves_maupertuis.png" in pictures
+    assert any(p.startswith("matches_maupertuis_01.jpg") for p in pictures)
+    for name in pictures:
+        img = mpimg.imread(tmp_path / "rep" / name)
+        assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0.01
+    curves = mpimg.imread(tmp_path / "rep" / "error_curves_maupertuis.png")
+    assert curves.shape[:2] == (400, 1000)
 
 
 @pytest.mark.slow
