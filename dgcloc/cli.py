@@ -298,10 +298,8 @@ def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, to
     if protocol is None:
         raise DgclocError(f"{dataset} has no {route!r} route")
     for name in scenes:
-        out = workdir if workdir is not None and len(scenes) == 1 else (
-            (workdir or Path("outputs") / dataset) / name)
-        if workdir is None:
-            out = Path("outputs") / dataset / name
+        base = workdir or Path("outputs") / dataset
+        out = base if workdir is not None and len(scenes) == 1 else base / name
         inputs = prepare_scene(dataset, name, root, out, route)
         conf = RunConfig(matcher=matcher, matcher_options=options,
                          topk=topk if topk != 10 else inputs.protocol.topk,
