@@ -409,11 +409,15 @@ def demo(
                           "dgcgnn)."),
     ] = None,
     topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+    weights: Weights = None,
 ):
     """Run everything on the bundled Sacré-Cœur photos, leave-one-out, and report."""
     from . import demo as demo_module
 
-    demo_module.main(workdir, matcher, topk, console=console)
+    options = {"dgcgnn": {"weights": weights}} if weights is not None else None
+    if weights is not None and not matcher:
+        matcher = ["dgcgnn", "sift-nn"]
+    demo_module.main(workdir, matcher, topk, console=console, matcher_options=options)
 
 
 data_app = typer.Typer(help="Benchmark datasets: check what is present.", no_args_is_help=True)

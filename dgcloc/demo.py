@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +53,9 @@ def main(
     topk: int = 10,
     progress: bool = True,
     console: Console | None = None,
+    matcher_options: Mapping[str, Mapping] | None = None,
 ) -> dict[str, Path]:
+    """Run the demo; ``matcher_options`` maps a matcher name to its options (e.g. weights)."""
     console = console or Console()
     matchers_to_run = list(matchers_to_run or default_matchers())
     workdir = Path(workdir)
@@ -92,7 +94,7 @@ def main(
     outputs: dict[str, Path] = {}
     evaluations = {}
     for rank, matcher_name in enumerate(matchers_to_run):
-        matcher = matchers.create(matcher_name)
+        matcher = matchers.create(matcher_name, **(matcher_options or {}).get(matcher_name, {}))
         # The first matcher's files go to the work directory itself (poses.txt, report.json),
         # the others' to a folder each.
         sub = workdir if rank == 0 else workdir / matcher_name
