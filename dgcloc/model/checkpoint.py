@@ -1,0 +1,262 @@
+"""Weights files: import of the authors' Lightning checkpoints and dgcloc's own format.
+
+Loading never executes pickled code: ``torch.load(weights_only=True)`` first, and only if that
+refuses a global, a restricted unpickler that maps Lightning/argparse classes to plain dicts and
+rejects everything else. Authors' storages are tagged ``cuda:0``, so everything is mapped to CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import re
+import types
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..errors import DgclocError
+from .config import DGCGNNConfig
+from .dgcgnn import DGCGNN
+from .runtime import keep_freed_memory
+
+FORMAT = "dgcloc-dgcgnn"
+VERSION = 1
+
+
+class WeightsError(DgclocError, ValueError):
+    """A weights file is missing, truncated, corrupted, unsafe or does not fit the model."""
+
+
+# --------------------------------------------------------------------------- safe unpickling
+
+
+class _Record(dict):
+    """Stand-in for a pickled Lightning/argparse object: its state as a plain dict."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__()
+        self.update(kwargs)
+
+    def __setstate__(self, state: Any) -> None:
+        parts = state if isinstance(state, tuple) else (state,)
+        for part in parts:
+            if isinstance(part, dict):
+                self.update(part)
+
+
+_ALLOWED = {
+    ("collections", "OrderedDict"): OrderedDict,
+    ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
+    ("torch._utils", "_rebuild_parameter"): torch._utils._rebuild_parameter,
+    ("torch", "Size"): torch.Size,
+    ("builtins", "set"): set,
+    ("builtins", "frozenset"): frozenset,
+    ("argparse", "Namespace"): _Record,
+}
+_STUBBED_PACKAGES = ("pytorch_lightning", "lightning", "lightning_fabric")
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _ALLOWED:
+            return _ALLOWED[(module, name)]
+        if module.split(".")[0] in _STUBBED_PACKAGES:
+            return _Record
+        if module == "torch" and isinstance(getattr(torch, name, None), torch.dtype):
+            return getattr(torch, name)
+        raise pickle.UnpicklingError(f"refusing to load global {module}.{name}")
+
+
+def _restricted_load(file: Any, **kwargs: Any) -> Any:
+    return _RestrictedUnpickler(file, **kwargs).load()
+
+
+_RESTRICTED_PICKLE = types.SimpleNamespace(
+    Unpickler=_RestrictedUnpickler, load=_restricted_load, __name__="dgcloc_restricted_pickle"
+)
+
+
+def _torch_load(path: Path) -> Any:
+    if not path.is_file():
+        raise WeightsError("no such weights file", path)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        pass  # a global outside torch's allow-list (e.g. an old Lightning class): try ours
+    except Exception as exc:
+        raise WeightsError(f"not a readable checkpoint ({_first_line(exc)})", path) from None
+    try:
+        return torch.load(
+            path, map_location="cpu", weights_only=False, pickle_module=_RESTRICTED_PICKLE
+        )
+    except Exception as exc:
+        raise WeightsError(f"unsafe or unreadable checkpoint ({_first_line(exc)})", path) from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
+
+
+# --------------------------------------------------------------------------- authors' layout
+
+_ENCODERS = {
+    "raw_matcher.kp2d_enc.": "pos_encoder.",
+    "raw_matcher.color_enc.": "color_encoder.",
+    "classifier.encoder.": "classifier.encoder.",
+}
+_ENCODER_RULES = [
+    (r"conv_in\.0\.(weight|bias)", r"input.\1"),
+    (r"conv_(\d+)\.preconv\.0\.(weight|bias)", r"blocks.\1.pre.\2"),
+    (r"conv_(\d+)\.conv([12])\.0\.(weight|bias)", r"blocks.\1.conv\2.\3"),
+]
+_LOFTR = r"((?:q_proj|k_proj|v_proj|merge)\.weight|mlp\.[02]\.weight|norm[12]\.(?:weight|bias))"
+_RULES = [
+    (r"raw_matcher\.bin_score", "bin_cost"),
+    (r"raw_matcher\.attention\.att\.layers\.(\d+)\.(conv[123]\.weight)", r"init_layers.\1.\2"),
+    (rf"raw_matcher\.attention\.att\.layers\.(\d+)\.{_LOFTR}", r"init_layers.\1.\2"),
+    (rf"raw_matcher\.hier_matcher\.att_l([12])\.{_LOFTR}", r"hierarchical.level\1.\2"),
+    (r"classifier\.conv_out\.(weight|bias)", r"classifier.head.\1"),
+    (r"gcn_encoding\.layer\.(conv[123]\.weight)", r"global_graph.edge.\1"),
+    (r"gcn_encoding\.layer\.ang_embedding\.div_term", "global_graph.angle_embedding.div_term"),
+    (r"gcn_encoding\.layer\.proj1\.(weight|bias)", r"global_graph.angle_proj.\1"),
+    (r"gcn_encoding\.layer\.multiheadatt\.proj_([qkvp])\.(weight|bias)", r"global_graph.\1.\2"),
+    (r"gcn_encoding\.layer\.proj2\.(weight|bias)", r"global_graph.out.\1"),
+    (r"gcn_encoding\.layer\.norm\.(weight|bias)", r"global_graph.norm.\1"),
+]
+_SHARED_ALIAS = ("raw_matcher.kp3d_enc.", "raw_matcher.kp2d_enc.")
+
+
+def _our_name(key: str) -> str | None:
+    """Authors' state-dict key (without ``matcher.``) -> our parameter name, None if unknown."""
+    rules, prefix = _RULES, ""
+    for src, dst in _ENCODERS.items():
+        if key.startswith(src):
+            rules, prefix, key = _ENCODER_RULES, dst, key[len(src) :]
+            break
+    for pattern, target in rules:
+        match = re.fullmatch(pattern, key)
+        if match is not None:
+            return prefix + match.expand(target)
+    return None
+
+
+def _authors_config(hparams: Any, keys: set[str], path: Path) -> DGCGNNConfig:
+    if not isinstance(hparams, dict):
+        raise WeightsError("checkpoint has no hyper_parameters dict", path)
+    matcher = hparams.get("matcher_class")
+    if matcher != "OTMatcherCls":
+        raise WeightsError(f"unsupported matcher_class {matcher!r} (need 'OTMatcherCls')", path)
+    if hparams.get("p3d_type", "bvs") != "bvs":
+        raise WeightsError(f"unsupported p3d_type {hparams.get('p3d_type')!r} (need 'bvs')", path)
+    if not hparams.get("share_kp2d_enc", False):
+        raise WeightsError("checkpoint does not share the 2D/3D position encoder", path)
+    layers = hparams.get("att_layers")
+    if not isinstance(layers, list | tuple) or any(x not in ("self", "cross") for x in layers):
+        raise WeightsError(f"bad att_layers {layers!r}", path)
+    has = lambda prefix: any(k.startswith(prefix) for k in keys)  # noqa: E731
+    return DGCGNNConfig(
+        att_layers=tuple(layers),
+        use_color=has("raw_matcher.color_enc."),
+        global_embedding="gcn" if has("gcn_encoding.") else "off",
+        use_cluster_attention=has("raw_matcher.hier_matcher."),
+    )
+
+
+def _convert_authors(ckpt: Any, path: Path) -> tuple[DGCGNNConfig, dict[str, Tensor]]:
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
+        raise WeightsError("not a Lightning checkpoint (no state_dict)", path)
+    raw = {}
+    for key, value in ckpt["state_dict"].items():
+        if not isinstance(key, str) or not key.startswith("matcher."):
+            raise WeightsError(f"unexpected state_dict key {key!r}", path)
+        if not isinstance(value, Tensor):
+            raise WeightsError(f"{key} is not a tensor", path)
+        raw[key[len("matcher.") :]] = value
+    # The shared position encoder is stored under both names; keep one after checking equality.
+    for key in [k for k in raw if k.startswith(_SHARED_ALIAS[0])]:
+        twin = _SHARED_ALIAS[1] + key[len(_SHARED_ALIAS[0]) :]
+        alias = raw.pop(key)
+        if twin not in raw or not torch.equal(raw[twin], alias):
+            raise WeightsError(f"{key} is not a copy of {twin}", path)
+    cfg = _authors_config(ckpt.get("hyper_parameters"), set(raw), path)
+    expected = DGCGNN(cfg).state_dict()
+    state: dict[str, Tensor] = {}
+    for key, value in raw.items():
+        name = _our_name(key)
+        if name is None or name not in expected:
+            raise WeightsError(f"unknown tensor {key}", path)
+        target = expected[name].shape
+        if value.shape != target:
+            if value.numel() != target.numel() or value.shape[: len(target)] != target:
+                raise WeightsError(
+                    f"{key} has shape {tuple(value.shape)}, need {tuple(target)}", path
+                )
+            value = value.reshape(target)  # 1x1 convolutions -> linear layers
+        state[name] = value.detach().float().contiguous().clone()
+    missing = sorted(set(expected) - set(state))
+    if missing:
+        raise WeightsError(f"checkpoint lacks {len(missing)} tensors, e.g. {missing[0]}", path)
+    return cfg, state
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def _read(path: Path) -> tuple[DGCGNNConfig, dict[str, Tensor]]:
+    ckpt = _torch_load(path)
+    if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
+        if ckpt.get("version") != VERSION:
+            raise WeightsError(f"unsupported {FORMAT} version {ckpt.get('version')!r}", path)
+        try:
+            cfg = DGCGNNConfig.from_dict(dict(ckpt["config"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise WeightsError(f"bad config ({exc})", path) from None
+        state = ckpt.get("state_dict")
+        if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
+            raise WeightsError("bad state_dict", path)
+        return cfg, state
+    return _convert_authors(ckpt, path)
+
+
+def load_matcher(
+    path: str | Path, device: str | torch.device = "cpu", tune_allocator: bool = True
+) -> DGCGNN:
+    """Load a dgcloc weights file or an authors' Lightning checkpoint, in eval mode.
+
+    ``tune_allocator`` applies :func:`~dgcloc.model.runtime.keep_freed_memory` (process-wide),
+    which makes CPU forwards 15-25 % faster.
+    """
+    path = Path(path)
+    if tune_allocator:
+        keep_freed_memory()
+    cfg, state = _read(path)
+    model = DGCGNN(cfg)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise WeightsError(f"weights do not fit the model ({_first_line(exc)})", path) from None
+    return model.to(device).eval()
+
+
+def save_matcher(model: DGCGNN, path: str | Path) -> None:
+    """Write ``model`` in dgcloc's format (loadable with ``torch.load(weights_only=True)``)."""
+    state = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": dataclasses.asdict(model.cfg),
+        "state_dict": state,
+    }
+    torch.save(payload, Path(path))
+
+
+def import_authors_checkpoint(src: str | Path, dst: str | Path) -> DGCGNNConfig:
+    """Convert an authors' ``.ckpt`` into a dgcloc weights file; returns the model config."""
+    model = load_matcher(src)
+    save_matcher(model, dst)
+    return model.cfg

@@ -1,0 +1,46 @@
+"""Training losses (spec §3.1): OT negative log-likelihood and the weighted classifier BCE."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def assignment_mask(pairs: Tensor, num3d: int, num2d: int) -> Tensor:
+    """GT mask G (M+1, N+1) from GT pairs (i3d, i2d) (spec §1.6).
+
+    G[m, n] = 1 for every pair, G[m, N] = 1 for each unmatched 3D point, G[M, n] = 1 for each
+    unmatched 2D point, G[M, N] = 0.
+    """
+    mask = torch.zeros(num3d + 1, num2d + 1, dtype=torch.bool, device=pairs.device)
+    mask[pairs[:, 0], pairs[:, 1]] = True
+    mask[:num3d, num2d] = ~mask[:num3d, :num2d].any(1)
+    mask[num3d, :num2d] = ~mask[:num3d, :num2d].any(0)
+    return mask
+
+
+def ot_loss(log_scores: Tensor, mask: Tensor) -> Tensor:
+    """−mean log P over the True entries of the GT mask, dustbin entries included.
+
+    Takes log P straight from the log-domain Sinkhorn so that tiny plan entries cannot
+    underflow to log(0). P is the joint plan (mass 1), so the loss has an offset ~log(M+N).
+    """
+    return -log_scores[mask].mean()
+
+
+def classifier_loss(logits: Tensor, labels: Tensor) -> Tensor:
+    """BCE over the candidates with positives weighted by N_neg / N_pos; 0 without positives."""
+    labels = labels.to(logits.dtype)
+    positives = labels.sum()
+    if positives == 0:
+        return logits.sum() * 0.0
+    weight = torch.where(labels > 0, (labels.numel() - positives) / positives, 1.0)
+    return F.binary_cross_entropy_with_logits(logits, labels, weight=weight)
+
+
+def matcher_loss(output: dict[str, Tensor], gt_pairs: Tensor, cls_labels: Tensor) -> Tensor:
+    """L_ot + L_or for one sample's forward output (no weighting factor, as in the reference)."""
+    num3d, num2d = (s - 1 for s in output["log_scores"].shape)
+    mask = assignment_mask(gt_pairs, num3d, num2d)
+    return ot_loss(output["log_scores"], mask) + classifier_loss(output["cls_logits"], cls_labels)
