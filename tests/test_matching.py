@@ -44,3 +44,48 @@ def test_sift_nn_maps_db_keypoints_to_points(rng):
     m = matchers.create("sift-nn").match(q, [db])
     np.testing.assert_array_equal(m.point_index, 109 - m.keypoint_index)
     assert len(m) == 10
+
+
+def _views(rng, n2d=60, sizes=(40, 25, 5)):
+    q = QueryView("q", rng.uniform(0, 640, (n2d, 2)), rng.uniform(-0.5, 0.5, (n2d, 2)),
+                  rng.integers(0, 256, (n2d, 3)).astype(np.uint8), None)
+    dbs, start = [], 0
+    for i, m in enumerate(sizes):
+        dbs.append(DatabaseView(f"d{i}", np.arange(start, start + m),
+                                rng.uniform(-0.5, 0.5, (m, 2)),
+                                rng.integers(0, 256, (m, 3)).astype(np.uint8), None))
+        start += m // 2  # overlapping point ids between db images
+    return q, dbs
+
+
+def test_dgcgnn_matcher_batched_equals_per_image(tmp_path, rng):
+    import torch
+
+    from dgcloc.model import DGCGNN, save_matcher
+
+    torch.manual_seed(0)
+    save_matcher(DGCGNN(), tmp_path / "w.pt")
+    matcher = matchers.create("dgcgnn", weights=tmp_path / "w.pt", threshold=0.0)
+    q, dbs = _views(rng)
+    merged = matcher.match(q, dbs)
+    singles = merge_matches([matcher.match(q, [db]) for db in dbs])
+    np.testing.assert_array_equal(merged.keypoint_index, singles.keypoint_index)
+    np.testing.assert_array_equal(merged.point_index, singles.point_index)
+    np.testing.assert_allclose(merged.scores, singles.scores, atol=1e-5)
+    # The 5-point db image is below the 10-point minimum and contributes nothing.
+    assert len(matcher.match(q, [dbs[2]])) == 0
+    before = matchers.create("dgcgnn", weights=tmp_path / "w.pt", merge="before", threshold=0.0)
+    pooled = before.match(q, dbs)
+    all_points = set(np.concatenate([d.point_index for d in dbs]).tolist())
+    assert len(pooled) > 0 and set(pooled.point_index.tolist()) <= all_points
+
+
+def test_dgcgnn_matcher_needs_weights():
+    import pytest
+
+    from dgcloc import DEFAULT_WEIGHTS, DgclocError
+
+    if DEFAULT_WEIGHTS.exists():
+        pytest.skip("default weights are shipped")
+    with pytest.raises(DgclocError, match="no default DGC-GNN weights"):
+        matchers.create("dgcgnn")

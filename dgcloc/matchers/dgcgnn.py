@@ -83,15 +83,18 @@ class DGCGNNMatcher:
         device = next(self.model.parameters()).device
         pts2d = torch.as_tensor(query.bearings, dtype=torch.float32, device=device)
         col2d = torch.as_tensor(colors_to_unit(query.colors), device=device)
+        kept = [(db, self._subsample(len(db.point_index), rng)) for db in sets
+                 if len(db.point_index) >= self.conf.min_points]
+        if not kept:
+            return Matches2D3D.empty()
+        pts3d = [torch.as_tensor(db.bearings[k], dtype=torch.float32, device=device)
+                 for db, k in kept]
+        col3d = [torch.as_tensor(colors_to_unit(db.colors[k]), device=device) for db, k in kept]
+        # All retrieved db images of the query in one batched forward (same 2D side).
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.conf.bf16):
+            outputs = self.model.forward_batch(pts2d, col2d, pts3d, col3d)
         per_image = []
-        for db in sets:
-            if len(db.point_index) < self.conf.min_points:
-                continue
-            keep = self._subsample(len(db.point_index), rng)
-            pts3d = torch.as_tensor(db.bearings[keep], dtype=torch.float32, device=device)
-            col3d = torch.as_tensor(colors_to_unit(db.colors[keep]), device=device)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.conf.bf16):
-                out = self.model(pts2d, col2d, pts3d, col3d)
+        for (db, keep), out in zip(kept, outputs, strict=True):
             probs = out["match_probs"][:-1, :-1].float().cpu().numpy()
             i3d, i2d = np.nonzero(probs > self.conf.threshold)
             per_image.append(Matches2D3D(i2d.astype(np.int64), db.point_index[keep][i3d],
