@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from ..errors import DgclocError
+from ..io.atomic import atomic_path
 from .config import DGCGNNConfig
 from .dgcgnn import DGCGNN
 from .runtime import keep_freed_memory
@@ -243,16 +244,28 @@ def load_matcher(
     return model.to(device).eval()
 
 
-def save_matcher(model: DGCGNN, path: str | Path) -> None:
-    """Write ``model`` in dgcloc's format (loadable with ``torch.load(weights_only=True)``)."""
-    state = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+def save_matcher(model: DGCGNN, path: str | Path, half: bool = False) -> None:
+    """Write ``model`` in dgcloc's format (loadable with ``torch.load(weights_only=True)``).
+
+    ``half`` stores the weight matrices in float16 (half the size, as the shipped weights);
+    buffers and scalars stay float32. Loading casts back to float32.
+    """
+    buffers = {name for name, _ in model.named_buffers()}
+
+    def stored(name: str, value: Tensor) -> Tensor:
+        value = value.detach().cpu().contiguous().clone()
+        if half and value.is_floating_point() and value.numel() > 1 and name not in buffers:
+            return value.half()
+        return value
+
     payload = {
         "format": FORMAT,
         "version": VERSION,
         "config": dataclasses.asdict(model.cfg),
-        "state_dict": state,
+        "state_dict": {k: stored(k, v) for k, v in model.state_dict().items()},
     }
-    torch.save(payload, Path(path))
+    with atomic_path(Path(path)) as tmp:
+        torch.save(payload, tmp)
 
 
 def import_authors_checkpoint(src: str | Path, dst: str | Path) -> DGCGNNConfig:
