@@ -416,7 +416,7 @@ def demo(
 
     options = {"dgcgnn": {"weights": weights}} if weights is not None else None
     if weights is not None and not matcher:
-        matcher = ["dgcgnn", "sift-nn"]
+        matcher = ["sift-nn", "dgcgnn"]
     demo_module.main(workdir, matcher, topk, console=console, matcher_options=options)
 
 

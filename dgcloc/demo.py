@@ -41,10 +41,10 @@ def scene_scale(cam_centers: np.ndarray) -> float:
 
 
 def default_matchers() -> list[str]:
-    """DGC-GNN with the SIFT baseline beside it when its weights ship; else the baseline."""
+    """The SIFT baseline, with DGC-GNN beside it when its weights ship (docs/model_card.md)."""
     from . import DEFAULT_WEIGHTS
 
-    return ["dgcgnn", "sift-nn"] if DEFAULT_WEIGHTS.exists() else ["sift-nn"]
+    return ["sift-nn", "dgcgnn"] if DEFAULT_WEIGHTS.exists() else ["sift-nn"]
 
 
 def main(
