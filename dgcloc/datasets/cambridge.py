@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
-from ..io.text import read_pairs
+from ..io.text import pair_file, read_pairs
 from .nvm import ModelArrays, image_size, nvm_to_model, read_nvm, scale_camera
 
 if TYPE_CHECKING:
@@ -121,15 +121,8 @@ def query_cameras(model: ModelArrays, names: Iterable[str], image_dir: Path,
 
 
 def _pair_file(root: Path, scene: str, pairs_path: Path | None | Default) -> Path | None:
-    if pairs_path is None:
-        return None
-    if pairs_path == "default":
-        candidates = [Path(root) / scene / PAIRS_NAME, Path(root) / SATTLER_DIR / scene /
-                      PAIRS_NAME]
-        return next((p for p in candidates if p.is_file()), None)
-    if not Path(pairs_path).is_file():
-        raise DgclocError("pair file not found", pairs_path)
-    return Path(pairs_path)
+    return pair_file(pairs_path, [Path(root) / scene / PAIRS_NAME,
+                                  Path(root) / SATTLER_DIR / scene / PAIRS_NAME])
 
 
 def prepare_sfm(

@@ -84,20 +84,27 @@ def _check_7scenes(root: Path, scene: str) -> list[FileStatus]:
     model = root / sevenscenes.SFM_DIR / scene / "triangulated"
     add("SfM model", model, _model_present(model), ("sfm",), SATTLER_7SCENES)
     test_list = model / "list_test.txt"
-    detail = ""
-    present = test_list.is_file()
-    if present and scene_dir.is_dir():
-        names = sevenscenes.read_test_list(test_list)
-        absent = [n for n in names if not (scene_dir / n).is_file()]
-        present = not absent
-        detail = f"{len(names)} test images" + (
-            f", {len(absent)} missing under {scene_dir} (e.g. {absent[0]})" if absent else "")
+    present, detail = _listed_images(test_list, sevenscenes.read_test_list, scene_dir,
+                                     "test images")
     add("list_test.txt", test_list, present, ("sfm",), SATTLER_7SCENES, detail)
     pairs = sevenscenes._default_pairs(root, scene)
     found = next((p for p in pairs if p.is_file()), pairs[0])
     add("DenseVLAD pairs", found, found.is_file(), ("sfm",), DENSEVLAD_7SCENES,
         "hloc's protocol; optional for the depth route")
     return out
+
+
+def _listed_images(list_path: Path, reader, scene_dir: Path, noun: str) -> tuple[bool, str]:
+    """Whether a list file exists and every image it names is under ``scene_dir``."""
+    if not list_path.is_file():
+        return False, ""
+    if not scene_dir.is_dir():
+        return True, ""
+    names = reader(list_path)
+    absent = [n for n in names if not (scene_dir / n).is_file()]
+    detail = f"{len(names)} {noun}" + (
+        f", {len(absent)} missing under {scene_dir} (e.g. {absent[0]})" if absent else "")
+    return not absent, detail
 
 
 def _check_cambridge(root: Path, scene: str) -> list[FileStatus]:
@@ -121,13 +128,7 @@ def _check_cambridge(root: Path, scene: str) -> list[FileStatus]:
     add("empty_all", sattler / "empty_all", _model_present(sattler / "empty_all"), ("sfm",),
         SATTLER_CAMBRIDGE)
     query_list = sattler / "list_query.txt"
-    present, detail = query_list.is_file(), ""
-    if present and scene_dir.is_dir():
-        names = cambridge.read_image_list(query_list)
-        absent = [n for n in names if not (scene_dir / n).is_file()]
-        present = not absent
-        detail = f"{len(names)} queries" + (
-            f", {len(absent)} missing under {scene_dir} (e.g. {absent[0]})" if absent else "")
+    present, detail = _listed_images(query_list, cambridge.read_image_list, scene_dir, "queries")
     add("list_query.txt", query_list, present, ("sfm",), SATTLER_CAMBRIDGE, detail)
     pairs = [scene_dir / cambridge.PAIRS_NAME, sattler / cambridge.PAIRS_NAME]
     found = next((p for p in pairs if p.is_file()), pairs[0])

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d, rotmat_to_quat_wxyz
-from ..io.text import read_pairs
+from ..io.text import pair_file, read_pairs
 from .nvm import ModelArrays
 from .rgbd import GOMATCH_7SCENES, RGBDCalibration, RGBDFrame, build_depth_map
 
@@ -152,13 +152,7 @@ def _default_pairs(root: Path, scene: str) -> list[Path]:
 
 
 def _pair_file(root: Path, scene: str, pairs_path: Path | None | Default) -> Path | None:
-    if pairs_path is None:
-        return None
-    if pairs_path == "default":
-        return next((p for p in _default_pairs(root, scene) if p.is_file()), None)
-    if not Path(pairs_path).is_file():
-        raise DgclocError("pair file not found", pairs_path)
-    return Path(pairs_path)
+    return pair_file(pairs_path, _default_pairs(root, scene))
 
 
 def prepare_depth(

@@ -47,6 +47,18 @@ def write_pairs(path: Path, retrieval: Mapping[str, Iterable[str]]) -> None:
     write_text_atomic(path, "\n".join(lines))
 
 
+def pair_file(given: Path | str | None, defaults: Iterable[Path]) -> Path | None:
+    """A pair file to use: ``"default"`` = the first existing of ``defaults`` (or none),
+    ``None`` = none (retrieve instead), a path = that file, which must exist."""
+    if given is None:
+        return None
+    if given == "default":
+        return next((p for p in defaults if p.is_file()), None)
+    if not Path(given).is_file():
+        raise DgclocError("pair file not found", given)
+    return Path(given)
+
+
 def read_query_list(path: Path) -> dict[str, Camera]:
     """Query list with intrinsics: ``name MODEL width height params...`` (COLMAP models)."""
     queries: dict[str, Camera] = {}
