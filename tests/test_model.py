@@ -348,7 +348,20 @@ def test_benchmark_smoke() -> None:
     row = bench._measure(64, "bfloat16", runs=2, warmup=1, threads=1)
     assert row["median_ms"] > 0 and set(row["stages_ms"]) == set(bench.STAGES)
     assert row["stages_ms"]["encoders"] > 0 and row["stages_ms"]["kmeans"] > 0
+    assert 0 < row["matmul_ms"] < row["median_ms"] * 2 and row["gemm_gflops"] > 1
+    assert row["matmul_floor_ms"] == pytest.approx(1e3 * row["matmul_gflop"] / row["gemm_gflops"])
     table = bench.format_table(
         {"results": [row], "agreement": {}, "reference_ms_1024": bench.REFERENCE_MS}
     )
     assert "bfloat16" in table and "encoders" in table
+
+
+def test_matmul_flops_scale_with_points() -> None:
+    """The FLOP count the benchmark's floor rests on: per-point layers dominate, so doubling
+    N = M doubles it (plus the quadratic OT cost); it is independent of the weight values."""
+    from dgcloc.model import bench
+
+    model = DGCGNN().eval()
+    small = bench.matmul_gflop(model, bench._inputs(128))
+    large = bench.matmul_gflop(model, bench._inputs(256))
+    assert 1.9 < large / small < 2.3

@@ -45,6 +45,10 @@ STAGES = (
     "classifier",
 )
 REFERENCE_MS = 3500.0  # authors' code, N = M = 1024, same machine class (fixture README)
+MATMUL_OPS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
+# GEMM shapes (rows, inner, out) that dominate a forward at N = M = 1024: the ceiling of what
+# this machine's BLAS sustains on the model's own products.
+GEMM_SHAPES = ((2048, 256, 256), (2048, 256, 512), (2048, 512, 512), (2048, 1024, 256))
 
 
 def _model() -> DGCGNN:
@@ -84,6 +88,33 @@ def _precision(dtype: str) -> AbstractContextManager:
     raise ValueError(f"unknown dtype {dtype!r} (float32 or bfloat16)")
 
 
+def matmul_gflop(model: DGCGNN, inputs: tuple[torch.Tensor, ...]) -> float:
+    """Matmul GFLOP of one forward (torch's FlopCounterMode; counted in float32, the same
+    products run under bf16 autocast)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(*inputs)
+    return counter.get_total_flops() / 1e9
+
+
+def gemm_gflops(dtype: str, repeats: int = 20) -> float:
+    """Best sustained GEMM rate (GFLOP/s) over :data:`GEMM_SHAPES` in ``dtype``."""
+    torch_dtype = torch.bfloat16 if dtype == "bfloat16" else torch.float32
+    best = 0.0
+    for rows, inner, out in GEMM_SHAPES:
+        a = torch.randn(rows, inner).to(torch_dtype)
+        b = torch.randn(inner, out).to(torch_dtype)
+        for _ in range(3):
+            a @ b
+        start = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+        seconds = (time.perf_counter() - start) / repeats
+        best = max(best, 2 * rows * inner * out / seconds / 1e9)
+    return best
+
+
 def _cpu_busy_seconds() -> float:
     """CPU seconds used by the whole machine so far (to spot other processes during a run)."""
     with open("/proc/stat") as f:
@@ -105,6 +136,7 @@ def _measure(
         keep_freed_memory()
     model = _model()
     inputs = _inputs(size)
+    gflop = matmul_gflop(model, inputs)
     with torch.inference_mode(), _precision(dtype):
         rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         for _ in range(warmup):
@@ -126,6 +158,9 @@ def _measure(
         # A stage runs once per forward, k-means three times: sum the calls of each forward.
         per_forward = np.array(spans[: runs * (len(spans) // runs)]).reshape(runs, -1).sum(1)
         stages_ms[stage] = float(np.median(per_forward)) / 1e3
+    matmul_ms = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS)
+    matmul_ms /= 1e3 * runs
+    gemm_rate = gemm_gflops(dtype)
     ms = np.array(times) * 1e3
     return {
         "size": size,
@@ -137,6 +172,10 @@ def _measure(
         "min_ms": float(ms.min()),
         "p90_ms": float(np.percentile(ms, 90)),
         "stages_ms": stages_ms,
+        "matmul_gflop": gflop,
+        "matmul_ms": matmul_ms,
+        "gemm_gflops": gemm_rate,
+        "matmul_floor_ms": 1e3 * gflop / gemm_rate,
         "peak_extra_mib": (rss_after - rss_before) / 1024.0,
         "foreign_cpu_fraction": max(foreign, 0.0) / (threads * float(ms.sum()) / 1e3),
     }
@@ -239,7 +278,20 @@ def _machine(threads: int) -> dict[str, Any]:
 
 def format_table(results: dict[str, Any]) -> str:
     """Markdown table: one row per (size, dtype), stage medians and totals in ms."""
-    head = ["N=M", "dtype", *STAGES, "total (median)", "min", "vs ref", "peak MiB", "busy"]
+    head = [
+        "N=M",
+        "dtype",
+        *STAGES,
+        "total (median)",
+        "min",
+        "vs ref",
+        "GFLOP",
+        "matmul ms",
+        "GEMM GFLOP/s",
+        "matmul floor ms",
+        "peak MiB",
+        "busy",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results["results"]:
         stages = [f"{r['stages_ms'][s]:.1f}" for s in STAGES]
@@ -254,6 +306,10 @@ def format_table(results: dict[str, Any]) -> str:
                     f"**{r['median_ms']:.1f}**",
                     f"{r['min_ms']:.1f}",
                     f"{ratio:.1f}x" if ratio else "",
+                    f"{r['matmul_gflop']:.1f}",
+                    f"{r['matmul_ms']:.1f}",
+                    f"{r['gemm_gflops']:.0f}",
+                    f"{r['matmul_floor_ms']:.1f}",
                     f"{r['peak_extra_mib']:.0f}",
                     f"{100 * r['foreign_cpu_fraction']:.0f}%",
                 ]
