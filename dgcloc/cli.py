@@ -420,7 +420,10 @@ def demo(
     demo_module.main(workdir, matcher, topk, console=console, matcher_options=options)
 
 
-data_app = typer.Typer(help="Benchmark datasets: check what is present.", no_args_is_help=True)
+data_app = typer.Typer(
+    help="Benchmark datasets: check what is present; build a missing 7Scenes SfM model.",
+    no_args_is_help=True,
+)
 app.add_typer(data_app, name="data")
 
 
@@ -442,6 +445,33 @@ def data_check(
             f"error: {len(absent)} file(s) needed by the {route} route are missing under {root}",
             highlight=False, markup=False)
         raise typer.Exit(1)
+
+
+@data_app.command("triangulate")
+def data_triangulate(
+    scene: Annotated[str, typer.Option(help="7Scenes scene (e.g. stairs).")],
+    root: Annotated[Path, typer.Option(help="7Scenes root (holds <scene>/seq-XX).")],
+    dataset: Annotated[str, typer.Option(help="Only 7scenes.")] = "7scenes",
+    output: Annotated[
+        Path | None,
+        typer.Option(help="Model folder [default: <root>/7scenes_sfm_triangulated/<scene>/"
+                          "triangulated, where the SfM route looks]."),
+    ] = None,
+):
+    """Triangulate a 7Scenes SfM model from the dataset's poses, in Sattler's layout.
+
+    For users without Sattler's 7scenes_sfm_triangulated download; the model is marked as
+    dgcloc's (its numbers are not comparable to hloc's published ones).
+    """
+    from .datasets import sevenscenes
+
+    if dataset != "7scenes":
+        raise DgclocError(f"data triangulate supports 7scenes only, not {dataset!r} "
+                          "(Cambridge ships its models)")
+    with console.status(f"triangulating {scene} (COLMAP SIFT, fixed poses)"):
+        out = sevenscenes.triangulate_scene(root, scene, output)
+    console.print((out / sevenscenes.TRIANGULATED_NOTE).read_text().strip(), highlight=False)
+    console.print(f"model → {out}")
 
 
 @app.command("train-data")

@@ -1,20 +1,25 @@
-"""Reference SfM with pycolmap (COLMAP SIFT, exhaustive matching, incremental mapping).
+"""Reference SfM with pycolmap (COLMAP SIFT, exhaustive matching).
 
-Used where a scene comes without a model, e.g. the bundled demo: the model gives the
-ground-truth poses and the 3D points. It is built with COLMAP's own features, independent
-of the keypoints dgcloc extracts, as a real scene's reference model would be.
+* :func:`reconstruct` — incremental mapping, where a scene comes without a model (the bundled
+  demo): the model gives the ground-truth poses and the 3D points.
+* :func:`triangulate` — points from *known* poses, as Sattler et al. built the 7Scenes SfM
+  models hloc uses; the poses are kept exactly.
+
+Both use COLMAP's own features, independent of the keypoints dgcloc extracts, as a real
+scene's reference model would be.
 """
 
 from __future__ import annotations
 
 import contextlib
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import pycolmap
 
 from .errors import DgclocError
+from .geometry import Camera, Rigid3d
 
 
 @contextlib.contextmanager
@@ -26,6 +31,22 @@ def quiet_colmap() -> Iterator[None]:
         yield
     finally:
         pycolmap.logging.minloglevel = previous
+
+
+def _features_and_matches(
+    database: Path, image_dir: Path, names: Sequence[str] | None, mode: pycolmap.CameraMode,
+    num_threads: int, max_image_size: int = 1600,
+) -> None:
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = num_threads
+    extraction.max_image_size = max_image_size
+    pycolmap.extract_features(
+        database, image_dir, image_names=list(names or []), camera_mode=mode,
+        extraction_options=extraction,
+    )
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    pycolmap.match_exhaustive(database, matching_options=matching)
 
 
 def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: int = 1) -> Path:
@@ -42,17 +63,9 @@ def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: i
     shutil.rmtree(scratch, ignore_errors=True)
     scratch.mkdir(parents=True)
     database = scratch / "database.db"
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = num_threads
-    extraction.max_image_size = 1600
     with quiet_colmap():
-        pycolmap.extract_features(
-            database, image_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE,
-            extraction_options=extraction,
-        )
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = num_threads
-        pycolmap.match_exhaustive(database, matching_options=matching)
+        _features_and_matches(database, image_dir, None, pycolmap.CameraMode.PER_IMAGE,
+                              num_threads)
         options = pycolmap.IncrementalPipelineOptions()
         options.random_seed = seed
         options.num_threads = num_threads
@@ -64,3 +77,62 @@ def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: i
     best.write(model_dir)
     shutil.rmtree(scratch, ignore_errors=True)
     return model_dir
+
+
+def triangulate(
+    image_dir: Path,
+    cameras: Mapping[str, Camera],
+    poses: Mapping[str, Rigid3d],
+    output_dir: Path,
+    num_threads: int = 1,
+) -> pycolmap.Reconstruction:
+    """Triangulate a COLMAP model of the images ``cameras`` names from their known
+    ``cam_from_world`` poses, written to ``output_dir`` (cameras/images/points3D.bin).
+
+    COLMAP SIFT at full resolution, exhaustive matching, then COLMAP's point triangulator with
+    the poses and intrinsics held fixed (the ground truth stays the ground truth).
+    """
+    names = list(cameras)
+    if not names:
+        raise DgclocError("no images to triangulate", image_dir)
+    absent = [n for n in names if n not in poses]
+    if absent:
+        raise DgclocError(f"{len(absent)} images have no pose (e.g. {absent[0]!r})", image_dir)
+    missing = [n for n in names if not (Path(image_dir) / n).is_file()]
+    if missing:
+        raise DgclocError(f"{len(missing)} images not found (e.g. {missing[0]!r})", image_dir)
+    output_dir = Path(output_dir)
+    scratch = output_dir.parent / f".{output_dir.name}.scratch"
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir(parents=True)
+    database_path = scratch / "database.db"
+    size = max(max(c.width, c.height) for c in cameras.values())
+    with quiet_colmap():
+        _features_and_matches(database_path, image_dir, names, pycolmap.CameraMode.PER_IMAGE,
+                              num_threads, max_image_size=size)
+        reconstruction = pycolmap.Reconstruction()
+        database = pycolmap.Database.open(database_path)
+        try:
+            for image in database.read_all_images():
+                camera = cameras[image.name].to_pycolmap()
+                camera.camera_id = image.camera_id
+                database.update_camera(camera)
+                reconstruction.add_camera_with_trivial_rig(camera)
+                reconstruction.add_image_with_trivial_frame(
+                    pycolmap.Image(name=image.name, camera_id=image.camera_id,
+                                   image_id=image.image_id),
+                    poses[image.name].to_pycolmap(),
+                )
+        finally:
+            database.close()
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = num_threads
+        output_dir.mkdir(parents=True, exist_ok=True)
+        model = pycolmap.triangulate_points(
+            reconstruction, database_path, image_dir, output_dir, options=options
+        )
+    shutil.rmtree(scratch, ignore_errors=True)
+    if model.num_points3D() == 0:
+        raise DgclocError("triangulation produced no 3D points (too few feature matches)",
+                          image_dir)
+    return model

@@ -433,3 +433,52 @@ def test_data_check_reports_an_incomplete_copy(tmp_path):
     assert len(check.check_dataset("7scenes", tmp_path)) > len(statuses)  # all 7 scenes
     with pytest.raises(DgclocError, match="dataset root not found"):
         check.check_dataset("7scenes", tmp_path / "none")
+
+
+# -- SfM route end to end on the real frames, with a model dgcloc triangulates -------------
+
+
+@pytest.mark.slow
+def test_sfm_route_end_to_end_on_a_triangulated_model_of_the_real_frames(tmp_path):
+    """`dgcloc data triangulate` then `dgcloc localize --route sfm` on the real stairs frames:
+    the model keeps the pose.txt poses exactly, and the route writes poses and a report."""
+    import json
+    import subprocess
+    import sys
+
+    root = tmp_path / "7scenes"
+    shutil.copytree(stairs_root(), root / "stairs")
+
+    def cli(*args):
+        proc = subprocess.run([sys.executable, "-m", "dgcloc.cli", *map(str, args)],
+                              capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        return proc
+
+    cli("data", "triangulate", "--scene", "stairs", "--root", root)
+    model_dir = root / sevenscenes.SFM_DIR / "stairs" / "triangulated"
+    model = ModelArrays.read(model_dir, require_points=True)
+    assert len(model.image_names) == 12 and len(model.point_ids) > 20
+    scene_dir = root / "stairs"
+    for name, pose in model.poses().items():
+        expected = sevenscenes.read_pose(sevenscenes.frame_file(scene_dir, name, "pose"))
+        np.testing.assert_allclose(pose.rotation, expected.rotation, atol=1e-9)
+        np.testing.assert_allclose(pose.translation, expected.translation, atol=1e-9)
+    assert np.nanmax(model.reprojection_errors()) < 12  # COLMAP's filter: 4 px on fixed poses
+    test = (model_dir / "list_test.txt").read_text().split()
+    assert sorted(test) == sevenscenes.list_frames(scene_dir, ["seq-01", "seq-04"])
+
+    status = check.check_dataset("7scenes", root, ["stairs"])
+    assert [s.item for s in check.missing(status, "sfm")] == ["DenseVLAD pairs"]
+    by_item = {s.item: s for s in status}
+    assert by_item["SfM model"].present and "dgcloc" in by_item["SfM model"].detail
+    work = tmp_path / "run"
+    cli("localize", "--dataset", "7scenes", "--scene", "stairs", "--root", root,
+        "--route", "sfm", "--workdir", work)
+    poses = read_poses(work / "poses.txt")
+    report = json.loads((work / "report.json").read_text())
+    assert set(poses) <= set(test) and report["hloc"]["n_queries"] == len(test)
+    assert sorted(q["name"] for q in report["queries"]) == sorted(test)
+    assert (work / "report.md").read_text().strip()
+    reference = ModelArrays.read(work / "reference_sfm")
+    assert not set(reference.image_names) & set(test)

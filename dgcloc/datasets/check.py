@@ -82,7 +82,10 @@ def _check_7scenes(root: Path, scene: str) -> list[FileStatus]:
             add(f"{seq} poses", folder, n[".pose.txt"] == n_color > 0, ("depth",), MSR_7SCENES,
                 f"{n['.pose.txt']} of {n_color}")
     model = root / sevenscenes.SFM_DIR / scene / "triangulated"
-    add("SfM model", model, _model_present(model), ("sfm",), SATTLER_7SCENES)
+    own = (model / sevenscenes.TRIANGULATED_NOTE).is_file()
+    add("SfM model", model, _model_present(model), ("sfm",),
+        SATTLER_7SCENES + ("" if own else "; or `dgcloc data triangulate`"),
+        "triangulated by dgcloc, not Sattler's" if own else "")
     test_list = model / "list_test.txt"
     present, detail = _listed_images(test_list, sevenscenes.read_test_list, scene_dir,
                                      "test images")

@@ -10,7 +10,9 @@ with lines ``sequence1``. Image names are ``seq-XX/frame-XXXXXX.color.<ext>`` re
   model with ``list_test.txt``; the reference model is that model minus the test images
   (written to the work directory); queries and ground truth are the test images' cameras
   and poses in the same model; pairs are DenseVLAD top-10
-  (``<root>/7scenes_densevlad_retrieval_top_10/<scene>_top10.txt``).
+  (``<root>/7scenes_densevlad_retrieval_top_10/<scene>_top10.txt``). Without Sattler's
+  model, :func:`triangulate_scene` builds one the same way (COLMAP SIFT triangulated from the
+  dataset's poses) in the same layout.
 * **Depth (GoMatch)**: queries = test-split frames, db = train-split frames (or the frames
   of a DenseVLAD pair file), ground truth = ``pose.txt``, and the map from depth
   (:mod:`dgcloc.datasets.rgbd`).
@@ -28,9 +30,10 @@ import numpy as np
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d, rotmat_to_quat_wxyz
+from ..io.atomic import write_text_atomic
 from ..io.text import pair_file, read_pairs
 from .nvm import ModelArrays
-from .rgbd import GOMATCH_7SCENES, RGBDCalibration, RGBDFrame, build_depth_map
+from .rgbd import CENTRED_7SCENES, GOMATCH_7SCENES, RGBDCalibration, RGBDFrame, build_depth_map
 
 if TYPE_CHECKING:
     from . import SceneInputs
@@ -226,6 +229,44 @@ def prepare_depth(
     return inputs
 
 
+TRIANGULATED_NOTE = "TRIANGULATED_BY_DGCLOC.txt"
+
+
+def triangulate_scene(
+    root: Path, scene: str, output: Path | None = None, num_threads: int = 1
+) -> Path:
+    """A Sattler-layout SfM model of all train + test frames, triangulated from ``pose.txt``.
+
+    Sattler's models were triangulated with COLMAP SIFT from the 7Scenes poses too, but from
+    his own reconstruction setup: numbers on this model are dgcloc's, not comparable to hloc's
+    published ones. Writes ``<output>/{cameras,images,points3D}.bin`` and ``list_test.txt``
+    (default ``<root>/7scenes_sfm_triangulated/<scene>/triangulated``) and a note saying so.
+    """
+    from ..sfm import triangulate
+
+    scene_dir = Path(root) / scene
+    if not scene_dir.is_dir():
+        raise DgclocError(f"7Scenes scene folder {scene!r} not found", root)
+    train = list_frames(scene_dir, read_split(scene_dir / "TrainSplit.txt"))
+    test = list_frames(scene_dir, read_split(scene_dir / "TestSplit.txt"))
+    poses = {n: read_pose(frame_file(scene_dir, n, "pose")) for n in train + test}
+    valid = {n: p for n, p in poses.items() if p is not None}
+    camera = CENTRED_7SCENES.color_camera()  # Sattler's models: PINHOLE 525 525 320 240
+    output = Path(output) if output is not None else Path(root) / SFM_DIR / scene / "triangulated"
+    model = triangulate(scene_dir, {n: camera for n in valid}, valid, output, num_threads)
+    test_names = [n for n in test if n in valid]
+    write_text_atomic(output / "list_test.txt", "".join(f"{n}\n" for n in test_names))
+    write_text_atomic(
+        output / TRIANGULATED_NOTE,
+        f"Triangulated by dgcloc (COLMAP SIFT, poses from pose.txt held fixed): "
+        f"{model.num_reg_images()} images, {model.num_points3D()} points, "
+        f"{len(poses) - len(valid)} frames skipped for a non-finite pose.\n"
+        "Not Sattler's 7scenes_sfm_triangulated model: results are not comparable to "
+        "hloc's published 7Scenes numbers.\n",
+    )
+    return output
+
+
 def _build(feature_path: Path, frames, calibration, progress):
     return build_depth_map(frames, feature_path, calibration, progress=progress)
 
@@ -280,6 +321,8 @@ def prepare_sfm(
     queries: dict[str, Camera] = {n: cameras[n] for n in test}
     notes = [f"reference model: {reference.num_images} db images, "
              f"{len(reference.point_ids)} points (of {len(full.point_ids)})"]
+    if (sfm_dir / TRIANGULATED_NOTE).is_file():
+        notes.append(f"model triangulated by dgcloc, not Sattler's ({sfm_dir / TRIANGULATED_NOTE})")
     pair_file = _pair_file(root, scene, pairs_path)
     pairs = None
     if pair_file is not None:
