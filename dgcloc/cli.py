@@ -533,6 +533,12 @@ def evaluate_matching(
     untrained: Annotated[bool, typer.Option(help="Add the untrained model (seed 0).")] = False,
     oracle: Annotated[bool, typer.Option(help="Add the Oracle (ground-truth matches).")] = True,
     sweep: Annotated[bool, typer.Option(help="Outlier-sensitivity sweep (ratios 1 … 0).")] = False,
+    topk: Annotated[
+        int,
+        typer.Option("--k", help="db images per query: 1 = every sample alone; k > 1 merges a "
+                                 "query's first k samples after matching (needs a cache built "
+                                 "with --db-per-query k)."),
+    ] = 1,
     bf16: Bf16 = False,
 ):
     """The 2D-3D matching benchmark: reprojection AUC@1/5/10 px, precision, pose quantiles."""
@@ -553,8 +559,16 @@ def evaluate_matching(
         fns["DGC-GNN (untrained)"] = em.dgcgnn(DGCGNN().eval(), bf16)
     if not fns:
         raise DgclocError("nothing to evaluate: give --weights, --untrained or --oracle")
-    results = [em.evaluate(name, data, fn) for name, fn in fns.items()]
-    sweep_results = em.outlier_sweep(data, fns) if sweep else None
+    if not data:
+        raise DgclocError("the sample caches hold no samples", samples[0])
+    if topk < 1:
+        raise DgclocError(f"--k must be at least 1, got {topk}")
+    groups = em.query_groups([s.name for s in data], topk)
+    if topk > 1 and max(len(g) for g in groups) < 2:
+        raise DgclocError(f"--k {topk}: every query has a single db image in these caches "
+                          "(build them with `dgcloc train-data --db-per-query K`)")
+    results = [em.evaluate(name, data, fn, groups=groups) for name, fn in fns.items()]
+    sweep_results = em.outlier_sweep(data, fns, k=topk) if sweep else None
     em.write_results(output, results, sweep_results)
     console.print(em.markdown_table(results), highlight=False, markup=False)
     console.print(f"results: {output / 'matching.md'}")

@@ -3,8 +3,14 @@
 Each sample is one query against one db image's points (SfM-derived, RGB-D or synthetic;
 see :mod:`dgcloc.training`). A matcher is any function sample → (L, 2) pairs (i3d, i2d).
 The Oracle uses the ground-truth pairs, so its AUC bounds every matcher's. Precision P is
-the mean over samples of RANSAC inliers / matches (failed samples count 0), the paper's
+the mean over queries of RANSAC inliers / matches (failed queries count 0), the paper's
 definition, which its released code does not compute.
+
+``k`` is the paper's retrieval setting: k = 1 evaluates every sample (one db image) alone,
+as in its MegaDepth table; k > 1 groups the samples of a query (names ``scene:query:db``,
+built with ``dgcloc train-data --db-per-query k``) and localizes it once from the matches of
+its first k db images, matched one db image at a time and merged after matching (spec §1.4,
+the localization protocol; the paper does not say which mode its k = 10 numbers used).
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ class MatchingResult:
     rotation_quantiles: tuple[float, float, float]
     translation_quantiles: tuple[float, float, float]
     mean_matches: float
+    k: int = 1  # db images per query (samples merged after matching)
 
     def to_dict(self) -> dict:
         def clean(x):
@@ -53,6 +60,7 @@ class MatchingResult:
             "rotation_quantiles_deg": [clean(v) for v in self.rotation_quantiles],
             "translation_quantiles": [clean(v) for v in self.translation_quantiles],
             "mean_matches": clean(self.mean_matches),
+            "k": self.k,
         }
 
 
@@ -74,37 +82,60 @@ def dgcgnn(model: torch.nn.Module, bf16: bool = False) -> MatchFn:
     return match
 
 
+def query_groups(names: Sequence[str], k: int) -> list[list[int]]:
+    """Sample indices per query (first appearance order), at most ``k`` each; k = 1 keeps
+    every sample on its own."""
+    if k < 1:
+        raise ValueError(f"k must be ≥ 1, got {k}")
+    if k == 1:
+        return [[i] for i in range(len(names))]
+    groups: dict[str, list[int]] = {}
+    for i, name in enumerate(names):
+        members = groups.setdefault(name.rsplit(":", 1)[0], [])
+        if len(members) < k:
+            members.append(i)
+    return list(groups.values())
+
+
 def evaluate(
     name: str,
     samples: Sequence[MatchingSample | None],
     match_fn: MatchFn,
     pnp: PnPConfig | None = None,
+    groups: Sequence[Sequence[int]] | None = None,
 ) -> MatchingResult:
-    """Run one matcher on every sample; dropped samples (None) count as failures."""
+    """Run one matcher on every query; ``groups`` lists the sample indices of each query
+    (default: every sample alone, k = 1). Dropped samples (None) contribute nothing; a query
+    with none left counts as a failure."""
     pnp = pnp or pnp_confs["dgcgnn"]
+    groups = groups if groups is not None else [[i] for i in range(len(samples))]
     errors, inliers, matches, rot, trans = [], [], [], [], []
-    for sample in samples:
-        if sample is None:
+    for members in groups:
+        group = [samples[i] for i in members if samples[i] is not None]
+        if not group:
             errors.append(math.inf)
             inliers.append(0)
             matches.append(0)
             continue
-        pairs = np.asarray(match_fn(sample), np.int64).reshape(-1, 2)
-        res = estimate_pose(sample.name, sample.keypoints2d[pairs[:, 1]],
-                            sample.xyz3d[pairs[:, 0]], sample.query_camera, pnp)
+        first = group[0]
+        found = [np.asarray(match_fn(s), np.int64).reshape(-1, 2) for s in group]
+        kp = np.concatenate([s.keypoints2d[p[:, 1]] for s, p in zip(group, found, strict=True)])
+        xyz = np.concatenate([s.xyz3d[p[:, 0]] for s, p in zip(group, found, strict=True)])
+        res = estimate_pose(first.name, kp, xyz, first.query_camera, pnp)
         inliers.append(res.num_inliers)
-        matches.append(len(pairs))
+        matches.append(len(kp))
         err = math.inf
         if res.success:
-            gt = sample.query_cam_from_world
+            gt = first.query_cam_from_world
             rot.append(rotation_angle_deg(res.cam_from_world, gt))
             trans.append(float(np.linalg.norm(res.cam_from_world.translation - gt.translation)))
-            if len(sample.gt_pairs):
-                cam = res.cam_from_world.transform(sample.xyz3d[sample.gt_pairs[:, 0]])
+            gt_kp = np.concatenate([s.keypoints2d[s.gt_pairs[:, 1]] for s in group])
+            gt_xyz = np.concatenate([s.xyz3d[s.gt_pairs[:, 0]] for s in group])
+            if len(gt_kp):
+                cam = res.cam_from_world.transform(gt_xyz)
                 if np.all(cam[:, 2] > 0):
-                    proj = sample.query_camera.project(cam)
-                    err = float(np.linalg.norm(
-                        proj - sample.keypoints2d[sample.gt_pairs[:, 1]], axis=1).mean())
+                    proj = first.query_camera.project(cam)
+                    err = float(np.linalg.norm(proj - gt_kp, axis=1).mean())
         errors.append(err)
 
     def quantiles(v):
@@ -115,6 +146,7 @@ def evaluate(
         precision=matching_precision(inliers, matches), rotation_quantiles=quantiles(rot),
         translation_quantiles=quantiles(trans),
         mean_matches=float(np.mean(matches)) if matches else 0.0,
+        k=max((len(g) for g in groups), default=1),
     )
 
 
@@ -126,13 +158,14 @@ def with_outlier_rate(samples: Iterable[MatchingSample], rate: float, seed: int 
 
 
 def outlier_sweep(samples: Sequence[MatchingSample], matchers: Mapping[str, MatchFn],
-                  rates: Sequence[float] = SWEEP_RATES, seed: int = 0
+                  rates: Sequence[float] = SWEEP_RATES, seed: int = 0, k: int = 1,
                   ) -> dict[str, dict[float, MatchingResult]]:
     out: dict[str, dict[float, MatchingResult]] = {name: {} for name in matchers}
+    groups = query_groups([s.name for s in samples], k)
     for rate in rates:
         controlled = with_outlier_rate(samples, rate, seed)
         for name, fn in matchers.items():
-            out[name][rate] = evaluate(name, controlled, fn)
+            out[name][rate] = evaluate(name, controlled, fn, groups=groups)
     return out
 
 
@@ -141,13 +174,13 @@ def markdown_table(results: Sequence[MatchingResult]) -> str:
         return "–" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
     lines = ["| method | AUC @1 / 5 / 10 px | P (%) | R quantiles 25/50/75 (°) | "
-             "t quantiles 25/50/75 | matches | samples |", "|---|---|---|---|---|---|---|"]
+             "t quantiles 25/50/75 | matches | k | queries |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
         auc = " / ".join(f(r.auc[t]) for t in AUC_THRESHOLDS)
         rq = " / ".join(f(v) for v in r.rotation_quantiles)
         tq = " / ".join(f(v, 3) for v in r.translation_quantiles)
         lines.append(f"| {r.name} | {auc} | {f(r.precision)} | {rq} | {tq} | "
-                     f"{f(r.mean_matches, 0)} | {r.n_samples} |")
+                     f"{f(r.mean_matches, 0)} | {r.k} | {r.n_samples} |")
     return "\n".join(lines)
 
 
