@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -112,3 +113,28 @@ def test_report_malformed_pose_file(tmp_path):
 def test_missing_input_file(tmp_path):
     proc = dgcloc("map", "--info", tmp_path / "nope.h5")
     assert_clean_error(proc, tmp_path / "nope.h5", "file not found")
+
+
+def test_data_triangulate_bad_inputs(tmp_path):
+    assert_clean_error(dgcloc("data", "triangulate", "--scene", "stairs", "--root", tmp_path),
+                       "scene folder", tmp_path)
+    assert_clean_error(dgcloc("data", "triangulate", "--dataset", "cambridge", "--scene", "x",
+                              "--root", tmp_path), "7scenes only")
+    (tmp_path / "stairs").mkdir()
+    assert_clean_error(dgcloc("data", "triangulate", "--scene", "stairs", "--root", tmp_path),
+                       "split file not found")
+
+
+def test_evaluate_matching_k_needs_grouped_samples(tmp_path):
+    """--k 10 on a cache with one db image per query says how to build a grouped one."""
+    import dgcloc as package
+
+    assert_clean_error(dgcloc("evaluate-matching", "--samples", tmp_path / "none.h5",
+                              "--output", tmp_path / "out"), "none.h5")
+    cache = tmp_path / "syn.h5"
+    textures = Path(package.__file__).parent / "data" / "sacre_coeur"
+    proc = dgcloc("train-data", "synthetic", "--output", cache, "-n", 2, "--textures", textures)
+    assert proc.returncode == 0, proc.stderr
+    for k, fragment in ((10, "--db-per-query"), (0, "at least 1")):
+        assert_clean_error(dgcloc("evaluate-matching", "--samples", cache, "--output",
+                                  tmp_path / "out", "--k", k), fragment)

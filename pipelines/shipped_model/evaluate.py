@@ -8,6 +8,9 @@ Usage: python pipelines/shipped_model/evaluate.py WEIGHTS OUT_DIR [DATA_DIR]
 2. Localization on the bundled Sacré-Cœur photos, leave-one-out: trained vs untrained vs the
    SIFT baseline.
 3. Localization on the shared 7Scenes stairs frames (depth route).
+4. Outlier sensitivity on a held-out real scene: SfM pairs of the bundled Sacré-Cœur photos
+   (its demo reference model) with at most 50 % / 80 % outliers per side, and unfiltered (the
+   localization setting: 1024 query keypoints against the points of one db image).
 """
 
 import json
@@ -25,6 +28,7 @@ from dgcloc.model import DGCGNN, load_matcher, save_matcher
 from dgcloc.pipeline import RunConfig, run_scene, scene_from_dataset
 from dgcloc.training.cache import main as build_cache
 from dgcloc.training.cache import read_samples
+from dgcloc.training.sfm_samples import SfmSampleConfig, SfmScene, SfmSource
 
 SHARED = Path(__file__).resolve().parents[3] / "shared"
 
@@ -62,6 +66,17 @@ def main(weights: Path, out: Path, data: Path) -> dict:
     outputs = demo.main(out / "demo_sift", ["sift-nn"], progress=False, console=console)
     results["localization"]["Sacré-Cœur LOO, SIFT baseline"] = _summary(
         json.loads(outputs["sift-nn:json"].read_text()))
+
+    scene = SfmScene.from_colmap(out / "demo_sift" / "sfm" / "model", demo.DEMO_IMAGES)
+    source = SfmSource([scene], SfmSampleConfig(min_partners=1, db_per_query=1))
+    pairs = [x for i in range(len(source)) if (x := source.sample(i, 0)) is not None]
+    for rate in (0.5, 0.8, 1.0):
+        controlled = evaluate_matching.with_outlier_rate(pairs, rate)
+        rows = [evaluate_matching.evaluate(m, controlled, fn) for m, fn in fns.items()]
+        results["matching"][f"Sacré-Cœur SfM pairs, ≤{rate:.0%} outliers"] = {
+            "table": evaluate_matching.markdown_table(rows),
+            "rows": [r.to_dict() for r in rows],
+        }
 
     root = Path(tempfile.mkdtemp())
     (root / "stairs").symlink_to(SHARED / "data/real/7scenes_stairs_kapture")
