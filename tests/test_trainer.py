@@ -79,3 +79,24 @@ def test_torchrun_two_processes_match_one(tmp_path, caches):
     # gradients were summed, amplified by Adam (measured: 1.6e-4 relative at step 3).
     np.testing.assert_allclose(ddp[0], losses(single)[0], rtol=1e-6)
     np.testing.assert_allclose(ddp, losses(single), rtol=1e-3)
+
+
+@pytest.mark.parametrize("select_by", ["loss", "precision"])
+def test_best_checkpoint_follows_the_chosen_validation_metric(tmp_path, caches, select_by):
+    """best.ckpt is the epoch with the lowest loss, or the highest AUC / precision."""
+    import torch
+
+    trainer = Trainer(config(tmp_path, caches, max_steps=8, select_by=select_by))
+    trainer.fit(progress=False)
+    values = [v[select_by] for v in trainer.val_history]
+    pick = int(np.argmin(values) if select_by == "loss" else np.argmax(values))
+    best = torch.load(tmp_path / "run" / "best.ckpt", weights_only=False)
+    assert best["step"] == trainer.val_history[pick]["step"]
+    assert trainer.summary()[f"best_val_{select_by}"] == pytest.approx(values[pick])
+
+
+def test_select_by_is_checked(tmp_path, caches):
+    from dgcloc.errors import DgclocError
+
+    with pytest.raises(DgclocError, match="select_by"):
+        config(tmp_path, caches, select_by="auc@3")

@@ -37,6 +37,9 @@ from .samples import MatchingSample
 CLASSIFIER_LABEL_THRESHOLD = 0.01  # spec §3.1: reprojection error in normalised coordinates
 
 
+SELECT_BY = ("loss", "auc@1", "auc@5", "auc@10", "precision")
+
+
 @dataclass
 class TrainConfig:
     """Everything a run depends on; saved in every checkpoint."""
@@ -57,6 +60,15 @@ class TrainConfig:
     checkpoint_every: int = 50  # steps between resumable checkpoints
     num_threads: int | None = None
     device: str = "auto"
+    # Validation metric that picks best.ckpt: "loss" (lowest, the reference's choice), or
+    # "auc@1" / "auc@5" / "auc@10" / "precision" (highest). The validation loss can rise
+    # while matching improves (docs/model_card.md).
+    select_by: str = "loss"
+
+    def __post_init__(self) -> None:
+        if self.select_by not in SELECT_BY:
+            raise DgclocError(f"select_by must be one of {', '.join(SELECT_BY)}, "
+                              f"got {self.select_by!r}")
 
     @classmethod
     def from_file(cls, path: Path, **overrides) -> TrainConfig:
@@ -287,9 +299,11 @@ class Trainer:
         self.val_history.append(metrics)
         self.epoch += 1
         self.batch_index = 0
-        val_loss = metrics.get("loss", math.inf)
-        if self.val_sets and val_loss < self.best_val:
-            self.best_val = val_loss
+        # best_val is kept as "lower is better": the negated metric unless it is the loss.
+        sign = 1.0 if self.cfg.select_by == "loss" else -1.0
+        score = sign * metrics.get(self.cfg.select_by, sign * math.inf)
+        if self.val_sets and score < self.best_val:
+            self.best_val = score
             self.save("best.ckpt")
             if self.rank == 0:
                 save_matcher(self.model, self.out / "best_weights.pt")
@@ -341,7 +355,9 @@ class Trainer:
 
     def summary(self) -> dict:
         last = self.val_history[-1] if self.val_history else {}
-        return {"steps": self.step, "epochs": self.epoch, "best_val_loss": self.best_val,
+        best = self.best_val if self.cfg.select_by == "loss" else -self.best_val
+        return {"steps": self.step, "epochs": self.epoch,
+                f"best_val_{self.cfg.select_by}": best,
                 "last_train_loss": self.history[-1]["loss"] if self.history else None,
                 "last_val": last, "output": str(self.out)}
 
