@@ -568,7 +568,7 @@ def evaluate_matching(
         raise DgclocError(f"--k {topk}: every query has a single db image in these caches "
                           "(build them with `dgcloc train-data --db-per-query K`)")
     results = [em.evaluate(name, data, fn, groups=groups) for name, fn in fns.items()]
-    sweep_results = em.outlier_sweep(data, fns, k=topk) if sweep else None
+    sweep_results = em.outlier_sweep(data, fns, groups=groups) if sweep else None
     em.write_results(output, results, sweep_results)
     console.print(em.markdown_table(results), highlight=False, markup=False)
     console.print(f"results: {output / 'matching.md'}")

@@ -158,10 +158,11 @@ def with_outlier_rate(samples: Iterable[MatchingSample], rate: float, seed: int 
 
 
 def outlier_sweep(samples: Sequence[MatchingSample], matchers: Mapping[str, MatchFn],
-                  rates: Sequence[float] = SWEEP_RATES, seed: int = 0, k: int = 1,
+                  rates: Sequence[float] = SWEEP_RATES, seed: int = 0,
+                  groups: Sequence[Sequence[int]] | None = None,
                   ) -> dict[str, dict[float, MatchingResult]]:
+    """:func:`evaluate` at each maximum outlier rate; ``groups`` as there (default k = 1)."""
     out: dict[str, dict[float, MatchingResult]] = {name: {} for name in matchers}
-    groups = query_groups([s.name for s in samples], k)
     for rate in rates:
         controlled = with_outlier_rate(samples, rate, seed)
         for name, fn in matchers.items():
