@@ -59,6 +59,16 @@ def test_resume_continues_the_exact_trajectory(tmp_path, caches):
     assert (tmp_path / "a" / "run" / "best_weights.pt").exists()
 
 
+
+def test_resume_takes_the_learning_rate_of_the_config(tmp_path, caches):
+    """A fine-tune resumes the optimiser state but runs at the lr it was asked for."""
+    part = Trainer(config(tmp_path, caches, max_steps=1, val_caches=[]))
+    part.fit(progress=False)
+    tuned = Trainer(config(tmp_path, caches, max_steps=2, val_caches=[], lr=1e-4))
+    tuned.resume(tmp_path / "run" / "last.ckpt")
+    assert [g["lr"] for g in tuned.optimizer.param_groups] == [1e-4]
+    assert tuned.step == 1
+
 @pytest.mark.slow
 def test_torchrun_two_processes_match_one(tmp_path, caches):
     single = Trainer(config(tmp_path / "single", caches, max_steps=3, val_caches=[]))

@@ -214,6 +214,8 @@ class Trainer:
             raise DgclocError("not a dgcloc training checkpoint", path)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # the config's lr wins, e.g. to fine-tune
+            group["lr"] = self.cfg.lr
         self.epoch, self.batch_index, self.step = (state[k] for k in ("epoch", "batch_index",
                                                                       "step"))
         self.best_val, self.history, self.val_history = (
