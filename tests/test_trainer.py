@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,3 +111,12 @@ def test_select_by_is_checked(tmp_path, caches):
 
     with pytest.raises(DgclocError, match="select_by"):
         config(tmp_path, caches, select_by="auc@3")
+
+
+def test_the_shipped_recipe_configs_load_and_differ_only_in_lr():
+    """docs/model_card.md trains with config.json, then fine-tunes with finetune.json."""
+    recipe = Path(__file__).resolve().parents[1] / "pipelines" / "shipped_model"
+    base = asdict(TrainConfig.from_file(recipe / "config.json"))
+    tune = asdict(TrainConfig.from_file(recipe / "finetune.json"))
+    assert {k for k in base if base[k] != tune[k]} == {"lr"}
+    assert tune["lr"] < base["lr"]

@@ -8,9 +8,11 @@ Usage: python pipelines/shipped_model/evaluate.py WEIGHTS OUT_DIR [DATA_DIR]
 2. Localization on the bundled Sacré-Cœur photos, leave-one-out: trained vs untrained vs the
    SIFT baseline.
 3. Localization on the shared 7Scenes stairs frames (depth route).
-4. Outlier sensitivity on a held-out real scene: SfM pairs of the bundled Sacré-Cœur photos
-   (its demo reference model) with at most 50 % / 80 % outliers per side, and unfiltered (the
-   localization setting: 1024 query keypoints against the points of one db image).
+4. Outlier sensitivity on the two held-out real scenes: all british_museum query–db pairs
+   (up to 10 db images per query, k = 1) and the SfM pairs of the bundled Sacré-Cœur photos
+   (its demo reference model, up to 5 db images per query), with at most 50 % / 80 % outliers
+   per side and unfiltered (the localization setting: 1024 query keypoints against the points
+   of one db image).
 """
 
 import json
@@ -31,6 +33,7 @@ from dgcloc.training.cache import read_samples
 from dgcloc.training.sfm_samples import SfmSampleConfig, SfmScene, SfmSource
 
 SHARED = Path(__file__).resolve().parents[3] / "shared"
+VAL_SET = "vggsfm_british_museum"  # held out: never trained on (build_data.py)
 
 
 def main(weights: Path, out: Path, data: Path) -> dict:
@@ -67,16 +70,24 @@ def main(weights: Path, out: Path, data: Path) -> dict:
     results["localization"]["Sacré-Cœur LOO, SIFT baseline"] = _summary(
         json.loads(outputs["sift-nn:json"].read_text()))
 
+    all_bm = data / "british_museum_all_pairs.h5"
+    if not all_bm.exists():
+        build_cache("sfm", all_bm, seed=0, images=[SHARED / "data/train" / VAL_SET / "images"],
+                    db_per_query=10, min_partners=1, work_dir=data / "val_sfm-sfm",
+                    progress=False)
     scene = SfmScene.from_colmap(out / "demo_sift" / "sfm" / "model", demo.DEMO_IMAGES)
-    source = SfmSource([scene], SfmSampleConfig(min_partners=1, db_per_query=1))
-    pairs = [x for i in range(len(source)) if (x := source.sample(i, 0)) is not None]
-    for rate in (0.5, 0.8, 1.0):
-        controlled = evaluate_matching.with_outlier_rate(pairs, rate)
-        rows = [evaluate_matching.evaluate(m, controlled, fn) for m, fn in fns.items()]
-        results["matching"][f"Sacré-Cœur SfM pairs, ≤{rate:.0%} outliers"] = {
-            "table": evaluate_matching.markdown_table(rows),
-            "rows": [r.to_dict() for r in rows],
-        }
+    source = SfmSource([scene], SfmSampleConfig(min_partners=1, db_per_query=5))
+    real = {"british_museum SfM pairs": read_samples(all_bm),
+            "Sacré-Cœur SfM pairs": [x for i in range(len(source))
+                                     if (x := source.sample(i, 0)) is not None]}
+    for label, pairs in real.items():
+        for rate in (0.5, 0.8, 1.0):
+            controlled = evaluate_matching.with_outlier_rate(pairs, rate)
+            rows = [evaluate_matching.evaluate(m, controlled, fn) for m, fn in fns.items()]
+            results["matching"][f"{label}, ≤{rate:.0%} outliers"] = {
+                "table": evaluate_matching.markdown_table(rows),
+                "rows": [r.to_dict() for r in rows],
+            }
 
     root = Path(tempfile.mkdtemp())
     (root / "stairs").symlink_to(SHARED / "data/real/7scenes_stairs_kapture")
