@@ -574,7 +574,8 @@ def evaluate_matching(
     console.print(f"results: {output / 'matching.md'}")
 
 
-weights_app = typer.Typer(help="DGC-GNN weights: import the authors' checkpoint.",
+weights_app = typer.Typer(help="DGC-GNN weights: import the authors' checkpoint, export a "
+                          "training checkpoint.",
                           no_args_is_help=True)
 app.add_typer(weights_app, name="weights")
 
@@ -589,6 +590,20 @@ def weights_import(
 
     cfg = import_authors_checkpoint(src, dst)
     console.print(f"weights: {dst} (att_layers {list(cfg.att_layers)}, colour {cfg.use_color})")
+
+
+@weights_app.command("export")
+def weights_export(
+    src: Annotated[Path, typer.Argument(help="A dgcloc training checkpoint (RUN/last.ckpt).")],
+    dst: Annotated[Path, typer.Argument(help="dgcloc weights file to write.")],
+    half: Annotated[bool, typer.Option(help="Store weight matrices in float16 (as shipped).")]
+    = False,
+):
+    """Turn a training checkpoint into a weights file for --weights."""
+    from .training.trainer import export_weights
+
+    step = export_weights(src, dst, half=half)
+    console.print(f"weights: {dst} (step {step})")
 
 
 @app.command()

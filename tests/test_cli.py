@@ -138,3 +138,12 @@ def test_evaluate_matching_k_needs_grouped_samples(tmp_path):
     for k, fragment in ((10, "--db-per-query"), (0, "at least 1")):
         assert_clean_error(dgcloc("evaluate-matching", "--samples", cache, "--output",
                                   tmp_path / "out", "--k", k), fragment)
+
+
+def test_weights_export_bad_inputs(tmp_path):
+    assert_clean_error(dgcloc("weights", "export", tmp_path / "none.ckpt", tmp_path / "w.pt"),
+                       "none.ckpt", "not found")
+    other = tmp_path / "other.ckpt"
+    other.write_text("not a checkpoint")
+    assert_clean_error(dgcloc("weights", "export", other, tmp_path / "w.pt"), "other.ckpt")
+    assert not (tmp_path / "w.pt").exists()

@@ -9,8 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from dgcloc.demo import DEMO_IMAGES
+from dgcloc.model import load_matcher
 from dgcloc.training.cache import main as build_cache
 from dgcloc.training.trainer import TrainConfig, Trainer
 
@@ -120,3 +122,23 @@ def test_the_shipped_recipe_configs_load_and_differ_only_in_lr():
     tune = asdict(TrainConfig.from_file(recipe / "finetune.json"))
     assert {k for k in base if base[k] != tune[k]} == {"lr"}
     assert tune["lr"] < base["lr"]
+
+
+def test_weights_export_gives_the_trained_model(tmp_path, caches):
+    """`dgcloc weights export` turns last.ckpt into a file --weights loads (fp32 exact)."""
+    trainer = Trainer(config(tmp_path, caches, max_steps=1, val_caches=[]))
+    trainer.fit(progress=False)
+    for half in (False, True):
+        dst = tmp_path / f"w{int(half)}.pt"
+        proc = subprocess.run(
+            [sys.executable, "-m", "dgcloc.cli", "weights", "export",
+             str(tmp_path / "run" / "last.ckpt"), str(dst), *(["--half"] if half else [])],
+            capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        assert "step 1" in proc.stdout
+        loaded = load_matcher(dst).state_dict()
+        for name, value in trainer.model.state_dict().items():
+            if half:
+                torch.testing.assert_close(loaded[name], value, rtol=1e-3, atol=1e-3)
+            else:
+                assert torch.equal(loaded[name], value), name

@@ -104,6 +104,30 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
+def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
+    """A training checkpoint's state (``last.ckpt``, ``best.ckpt``), with clear errors."""
+    path = Path(path)
+    if not path.exists():
+        raise DgclocError("checkpoint not found", path)
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+    except Exception as err:  # a truncated or foreign file
+        raise DgclocError(f"cannot read training checkpoint ({err})", path) from None
+    if not isinstance(state, dict) or state.get("format") != "dgcloc-train":
+        raise DgclocError("not a dgcloc training checkpoint", path)
+    return state
+
+
+def export_weights(checkpoint: Path, weights: Path, half: bool = False) -> int:
+    """Write a training checkpoint's model as a weights file (what ``--weights`` loads;
+    ``half``: float16 storage, as the shipped weights). Returns the checkpoint's step."""
+    state = load_checkpoint(checkpoint)
+    model = DGCGNN(DGCGNNConfig(**state["config"].get("model", {})))
+    model.load_state_dict(state["model"])
+    save_matcher(model.eval(), weights, half=half)
+    return int(state["step"])
+
+
 def _device(name: str) -> torch.device:
     if name == "auto":
         if torch.cuda.is_available():
@@ -203,15 +227,7 @@ class Trainer:
         return path
 
     def resume(self, path: Path) -> None:
-        path = Path(path)
-        if not path.exists():
-            raise DgclocError("checkpoint not found", path)
-        try:
-            state = torch.load(path, map_location=self.device, weights_only=False)
-        except Exception as err:  # a truncated or foreign file
-            raise DgclocError(f"cannot read training checkpoint ({err})", path) from None
-        if state.get("format") != "dgcloc-train":
-            raise DgclocError("not a dgcloc training checkpoint", path)
+        state = load_checkpoint(path, self.device)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         for group in self.optimizer.param_groups:  # the config's lr wins, e.g. to fine-tune
