@@ -62,7 +62,6 @@ def test_resume_continues_the_exact_trajectory(tmp_path, caches):
     assert (tmp_path / "a" / "run" / "best_weights.pt").exists()
 
 
-
 def test_resume_takes_the_learning_rate_of_the_config(tmp_path, caches):
     """A fine-tune resumes the optimiser state but runs at the lr it was asked for."""
     part = Trainer(config(tmp_path, caches, max_steps=1, val_caches=[]))
@@ -71,6 +70,7 @@ def test_resume_takes_the_learning_rate_of_the_config(tmp_path, caches):
     tuned.resume(tmp_path / "run" / "last.ckpt")
     assert [g["lr"] for g in tuned.optimizer.param_groups] == [1e-4]
     assert tuned.step == 1
+
 
 @pytest.mark.slow
 def test_torchrun_two_processes_match_one(tmp_path, caches):
@@ -97,8 +97,6 @@ def test_torchrun_two_processes_match_one(tmp_path, caches):
 @pytest.mark.parametrize("select_by", ["loss", "precision"])
 def test_best_checkpoint_follows_the_chosen_validation_metric(tmp_path, caches, select_by):
     """best.ckpt is the epoch with the lowest loss, or the highest AUC / precision."""
-    import torch
-
     trainer = Trainer(config(tmp_path, caches, max_steps=8, select_by=select_by))
     trainer.fit(progress=False)
     values = [v[select_by] for v in trainer.val_history]
