@@ -1,6 +1,8 @@
 """Training samples: supervision (spec §1.6, §1.7, §3.1), SfM / MegaDepth / RGB-D sources,
 the HDF5 cache and the datasets."""
 
+import multiprocessing
+import os
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -392,8 +394,8 @@ def test_scannet_reader(tmp_path):
 class ListSource:
     """A finite source over fixed samples; index 2 is skipped, ``fail_at`` interrupts."""
 
-    def __init__(self, samples, fail_at=None):
-        self.samples, self.fail_at = samples, fail_at
+    def __init__(self, samples, fail_at=None, exit_at=None):
+        self.samples, self.fail_at, self.exit_at = samples, fail_at, exit_at
 
     def __len__(self):
         return len(self.samples)
@@ -404,6 +406,8 @@ class ListSource:
     def sample(self, index, seed=0):
         if index == self.fail_at:
             raise KeyboardInterrupt
+        if index == self.exit_at:
+            os._exit(3)  # a killed process: no exception handler, no file closed
         if index == 2:
             return None
         s = self.samples[index]
@@ -454,6 +458,30 @@ def test_build_cache_resume_extend_and_refuse(tmp_path):
         cache.build_cache(ListSource(samples), part, n=5, seed=2, progress=False)
     cache.build_cache(ListSource(samples), part, n=1, seed=2, progress=False, overwrite=True)
     assert cache.read_samples(part)[0].name == "toy0-2"
+
+
+def test_build_cache_resumes_after_the_process_is_killed(tmp_path):
+    samples = toy_samples(6)
+    ref = cache.read_samples(
+        cache.build_cache(ListSource(samples), tmp_path / "full.h5", seed=1, progress=False))
+    out = tmp_path / "c.h5"
+    killed = multiprocessing.get_context("fork").Process(
+        target=cache.build_cache, args=(ListSource(samples, exit_at=4), out),
+        kwargs={"seed": 1, "progress": False})
+    killed.start()
+    killed.join()
+    assert killed.exitcode == 3 and (tmp_path / ".c.h5.partial").exists()
+    cache.build_cache(ListSource(samples), out, seed=1, progress=False)  # resumes
+    assert all(a.equals(b) for a, b in zip(ref, cache.read_samples(out), strict=True))
+
+
+def test_build_cache_unreadable_partial_says_how_to_start_afresh(tmp_path):
+    (tmp_path / ".c.h5.partial").write_bytes(b"not hdf5")
+    with pytest.raises(DgclocError, match=r"c.h5.partial: cannot resume .*--overwrite"):
+        cache.build_cache(ListSource(toy_samples(2)), tmp_path / "c.h5", seed=1,
+                          progress=False)
+    cache.build_cache(ListSource(toy_samples(2)), tmp_path / "c.h5", seed=1, progress=False,
+                      overwrite=True)
 
 
 def test_cache_bad_files(tmp_path):

@@ -200,7 +200,7 @@ def build_cache(
                 return out
         shutil.copyfile(out, partial)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with open_h5(partial, "a") as fd:
+    with _open_partial(partial) as fd:
         if "format" not in fd.attrs:
             _init_file(fd, json.loads(describe), seed)
         _check_format(fd, partial)
@@ -224,6 +224,17 @@ def build_cache(
         fd.attrs["complete"] = True
     os.replace(partial, out)
     return out
+
+
+def _open_partial(partial: Path) -> h5py.File:
+    """The build file, opened to create or resume. It is created with HDF5's default
+    (oldest) format on purpose: the newest superblock marks a file open for writing, and a
+    build killed mid-way would leave a file that no later run could open to resume."""
+    try:
+        return h5py.File(partial, "a")
+    except (OSError, ValueError) as err:
+        raise DgclocError(f"cannot resume the interrupted build ({err}); start afresh with "
+                          "overwrite (--overwrite)", partial) from None
 
 
 def _check_same(fd: h5py.File, describe: str, seed: int, path: Path) -> None:
