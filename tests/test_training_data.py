@@ -392,7 +392,8 @@ def test_scannet_reader(tmp_path):
 
 
 class ListSource:
-    """A finite source over fixed samples; index 2 is skipped, ``fail_at`` interrupts."""
+    """A finite source over fixed samples; index 2 is skipped, ``fail_at`` interrupts,
+    ``exit_at`` ends the process as a kill would."""
 
     def __init__(self, samples, fail_at=None, exit_at=None):
         self.samples, self.fail_at, self.exit_at = samples, fail_at, exit_at
