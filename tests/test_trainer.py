@@ -101,7 +101,7 @@ def test_best_checkpoint_follows_the_chosen_validation_metric(tmp_path, caches, 
     trainer.fit(progress=False)
     values = [v[select_by] for v in trainer.val_history]
     pick = int(np.argmin(values) if select_by == "loss" else np.argmax(values))
-    best = torch.load(tmp_path / "run" / "best.ckpt", weights_only=False)
+    best = torch.load(tmp_path / "run" / "best.ckpt", weights_only=True)
     assert best["step"] == trainer.val_history[pick]["step"]
     assert trainer.summary()[f"best_val_{select_by}"] == pytest.approx(values[pick])
 

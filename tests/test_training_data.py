@@ -273,7 +273,7 @@ def test_megadepth_layout_gives_the_colmap_samples(tmp_path, maupertuis, maupert
     root, _ = maupertuis
     rec = pycolmap.Reconstruction(root / "reconstruction")
     write_megadepth(tmp_path / "md", root / "images", rec)
-    scene = sfm_samples.SfmScene.from_megadepth(tmp_path / "md", "0000")
+    scene = sfm_samples.SfmScene.from_megadepth(tmp_path / "md", "0000", trust_pickle=True)
     assert [v.name for v in scene.views] == [f"0000/images/0{i}.jpg" for i in range(4)]
     src = sfm_samples.SfmSource([scene], maupertuis_source.config)
     assert [p[1:] for p in src.pairs] == [p[1:] for p in maupertuis_source.pairs]

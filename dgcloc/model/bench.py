@@ -64,7 +64,7 @@ def _inputs(size: int) -> tuple[torch.Tensor, ...]:
     case = FIXTURES / "case_C.npz"
     rng = np.random.default_rng(size)
     if case.is_file():
-        data = np.load(case)
+        data = np.load(case, allow_pickle=False)
         arrays = [data[k] for k in ("pts2d", "color2d", "pts3d", "color3d")]
     else:
         scale = np.array([1.2, 0.9])
@@ -194,7 +194,7 @@ def agreement(threads: int = 2, weights: Path | None = None) -> dict[str, dict[s
         path = FIXTURES / f"case_{case}.npz"
         if not path.is_file():
             continue
-        data = np.load(path)
+        data = np.load(path, allow_pickle=False)
         inputs = [torch.from_numpy(data[k]) for k in ("pts2d", "color2d", "pts3d", "color3d")]
         outs = {}
         for dtype in ("float32", "bfloat16"):

@@ -1,17 +1,14 @@
 """Weights files: import of the authors' Lightning checkpoints and dgcloc's own format.
 
-Loading never executes pickled code: ``torch.load(weights_only=True)`` first, and only if that
-refuses a global, a restricted unpickler that maps Lightning/argparse classes to plain dicts and
-rejects everything else. Authors' storages are tagged ``cuda:0``, so everything is mapped to CPU.
+Both are read with :func:`dgcloc.io.safe_load.load_torch_file`, which never executes pickled
+code and maps Lightning/argparse objects to plain dicts. Authors' storages are tagged
+``cuda:0``; everything is loaded on CPU.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import pickle
 import re
-import types
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +17,7 @@ from torch import Tensor
 
 from ..errors import DgclocError
 from ..io.atomic import atomic_path
+from ..io.safe_load import first_line, load_torch_file
 from .config import DGCGNNConfig
 from .dgcgnn import DGCGNN
 from .runtime import keep_freed_memory
@@ -30,77 +28,6 @@ VERSION = 1
 
 class WeightsError(DgclocError, ValueError):
     """A weights file is missing, truncated, corrupted, unsafe or does not fit the model."""
-
-
-# --------------------------------------------------------------------------- safe unpickling
-
-
-class _Record(dict):
-    """Stand-in for a pickled Lightning/argparse object: its state as a plain dict."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__()
-        self.update(kwargs)
-
-    def __setstate__(self, state: Any) -> None:
-        parts = state if isinstance(state, tuple) else (state,)
-        for part in parts:
-            if isinstance(part, dict):
-                self.update(part)
-
-
-_ALLOWED = {
-    ("collections", "OrderedDict"): OrderedDict,
-    ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
-    ("torch._utils", "_rebuild_parameter"): torch._utils._rebuild_parameter,
-    ("torch", "Size"): torch.Size,
-    ("builtins", "set"): set,
-    ("builtins", "frozenset"): frozenset,
-    ("argparse", "Namespace"): _Record,
-}
-_STUBBED_PACKAGES = ("pytorch_lightning", "lightning", "lightning_fabric")
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _ALLOWED:
-            return _ALLOWED[(module, name)]
-        if module.split(".")[0] in _STUBBED_PACKAGES:
-            return _Record
-        if module == "torch" and isinstance(getattr(torch, name, None), torch.dtype):
-            return getattr(torch, name)
-        raise pickle.UnpicklingError(f"refusing to load global {module}.{name}")
-
-
-def _restricted_load(file: Any, **kwargs: Any) -> Any:
-    return _RestrictedUnpickler(file, **kwargs).load()
-
-
-_RESTRICTED_PICKLE = types.SimpleNamespace(
-    Unpickler=_RestrictedUnpickler, load=_restricted_load, __name__="dgcloc_restricted_pickle"
-)
-
-
-def _torch_load(path: Path) -> Any:
-    if not path.is_file():
-        raise WeightsError("no such weights file", path)
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        pass  # a global outside torch's allow-list (e.g. an old Lightning class): try ours
-    except Exception as exc:
-        raise WeightsError(f"not a readable checkpoint ({_first_line(exc)})", path) from None
-    try:
-        return torch.load(
-            path, map_location="cpu", weights_only=False, pickle_module=_RESTRICTED_PICKLE
-        )
-    except Exception as exc:
-        raise WeightsError(f"unsafe or unreadable checkpoint ({_first_line(exc)})", path) from None
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
 
 
 # --------------------------------------------------------------------------- authors' layout
@@ -209,12 +136,15 @@ def _convert_authors(ckpt: Any, path: Path) -> tuple[DGCGNNConfig, dict[str, Ten
 
 
 def _read(path: Path) -> tuple[DGCGNNConfig, dict[str, Tensor]]:
-    ckpt = _torch_load(path)
+    ckpt = load_torch_file(path, "weights", WeightsError)
     if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
         if ckpt.get("version") != VERSION:
             raise WeightsError(f"unsupported {FORMAT} version {ckpt.get('version')!r}", path)
         try:
-            cfg = DGCGNNConfig.from_dict(dict(ckpt["config"]))
+            config = ckpt["config"]
+            if isinstance(config, DGCGNNConfig):  # re-validated: unpickling skips __init__
+                config = dataclasses.asdict(config)
+            cfg = DGCGNNConfig.from_dict(dict(config))
         except (KeyError, TypeError, ValueError) as exc:
             raise WeightsError(f"bad config ({exc})", path) from None
         state = ckpt.get("state_dict")
@@ -240,7 +170,7 @@ def load_matcher(
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        raise WeightsError(f"weights do not fit the model ({_first_line(exc)})", path) from None
+        raise WeightsError(f"weights do not fit the model ({first_line(exc)})", path) from None
     return model.to(device).eval()
 
 

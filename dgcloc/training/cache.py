@@ -323,8 +323,13 @@ def make_source(
     min_partners: int | None = None,
     outlier_rate: tuple[float, float] | None = None,
     work_dir: Path | None = None,
+    trust_pickle: bool = False,
 ):
-    """The sample source the CLI options describe (see :func:`main`)."""
+    """The sample source the CLI options describe (see :func:`main`).
+
+    ``trust_pickle`` allows MegaDepth's pickled ``scene_info`` npz (``--trust-pickle``);
+    without it they are refused, since unpickling a crafted file runs its code.
+    """
     from .rgbd_samples import RgbdSampleConfig, RgbdSource, read_7scenes, read_scannet
     from .sfm_samples import SfmSampleConfig, SfmScene, SfmSource, colmap_scene_from_images
     from .synthetic import KINDS, SyntheticConfig, SyntheticSource, TextureBank
@@ -335,7 +340,8 @@ def make_source(
         if megadepth is not None:
             if not scenes:
                 raise DgclocError("MegaDepth needs at least one --scene")
-            return SfmSource([SfmScene.from_megadepth(megadepth, s) for s in scenes], config)
+            return SfmSource([SfmScene.from_megadepth(megadepth, s, trust_pickle)
+                              for s in scenes], config)
         if not images:
             raise DgclocError("sfm needs --images (with --sfm models, or to reconstruct), or "
                               "--megadepth with --scene")
@@ -379,7 +385,8 @@ def main(
 ) -> Path:
     """``dgcloc train-data {sfm,rgbd,synthetic}``: build (or resume/extend) a sample cache.
 
-    ``options`` are :func:`make_source`'s; reconstructions for ``sfm --images`` without
+    ``options`` are :func:`make_source`'s (``trust_pickle=True`` for ``--trust-pickle``,
+    MegaDepth's pickled scene info); reconstructions for ``sfm --images`` without
     ``--sfm`` go to ``<output stem>-sfm/`` beside the output unless ``work_dir`` is given.
     """
     output = Path(output)

@@ -20,6 +20,7 @@ MegaDepth's D2-Net layout (:meth:`SfmScene.from_megadepth`).
 from __future__ import annotations
 
 import struct
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from ..errors import DgclocError
 from ..features import ExtractConfig, extract_sift, read_image_rgb
 from ..geometry import Camera, Rigid3d
 from ..io.features import Features
+from ..io.safe_load import first_line
 from ..scene_map import align_to_keypoints, read_model
 from .samples import (
     MatchingSample,
@@ -102,18 +104,20 @@ class SfmScene:
         )
 
     @classmethod
-    def from_megadepth(cls, root: Path, scene: str) -> SfmScene:
+    def from_megadepth(cls, root: Path, scene: str, trust_pickle: bool = False) -> SfmScene:
         """MegaDepth as D2-Net preprocessed it (spec §5.1).
 
         ``root/scene_info/<scene>.npz`` (``image_paths``, ``intrinsics``, ``poses`` 4x4
         world→camera, ``points3D_id_to_2D``, ``overlap_matrix``), images at
         ``root/<image_path>`` (or with the ``Undistorted_SfM/`` prefix stripped), points at
         ``root/Undistorted_SfM/<scene>/sparse/points3D.bin`` or ``root/<scene>/sparse/``.
-        The npz holds Python dicts, so it is loaded with pickle: open only trusted files.
+        The npz holds pickled Python objects (dicts, arrays), which can run code when loaded:
+        it is refused unless ``trust_pickle`` (``--trust-pickle``) says it comes from a
+        trusted source (docs/trust.md).
         """
         root = Path(root)
         info_path = root / "scene_info" / f"{scene}.npz"
-        info = _load_scene_info(info_path)
+        info = _load_scene_info(info_path, trust_pickle)
         points_path = next(
             (p for p in (root / "Undistorted_SfM" / scene / "sparse" / "points3D.bin",
                          root / scene / "sparse" / "points3D.bin") if p.is_file()), None)
@@ -151,14 +155,24 @@ class SfmScene:
         return sc
 
 
-def _load_scene_info(path: Path) -> dict:
+def _load_scene_info(path: Path, trust_pickle: bool = False) -> dict:
+    """The npz's arrays; object arrays are unpickled only with ``trust_pickle``."""
     if not path.is_file():
         raise DgclocError("MegaDepth scene info not found", path)
+    if not zipfile.is_zipfile(path):  # np.load would unpickle a plain pickle file
+        raise DgclocError("not an .npz file", path)
     try:
-        with np.load(path, allow_pickle=True) as npz:
+        with np.load(path, allow_pickle=trust_pickle) as npz:
             info = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError) as err:
-        raise DgclocError(f"cannot read scene info ({err})", path) from None
+    except ValueError as err:
+        if not trust_pickle and "allow_pickle" in str(err):
+            raise DgclocError(
+                "scene info holds pickled Python objects, which can run code when loaded; "
+                "pass --trust-pickle (trust_pickle=True) only for files from a trusted source "
+                "(D2-Net's MegaDepth preprocessing)", path) from None
+        raise DgclocError(f"cannot read scene info ({first_line(err)})", path) from None
+    except Exception as err:  # truncated, or (trusted) pickles this Python cannot rebuild
+        raise DgclocError(f"cannot read scene info ({first_line(err)})", path) from None
     missing = {"image_paths", "intrinsics", "poses", "points3D_id_to_2D", "overlap_matrix"}
     missing -= set(info)
     if missing:

@@ -27,6 +27,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from ..errors import DgclocError
 from ..evaluation import matching_precision, reprojection_auc
 from ..io.atomic import atomic_path, write_text_atomic
+from ..io.safe_load import first_line, load_torch_file
 from ..localize import confs as pnp_confs
 from ..localize import estimate_pose
 from ..model import DGCGNN, DGCGNNConfig, save_matcher
@@ -104,17 +105,24 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
-def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
-    """A training checkpoint's state (``last.ckpt``, ``best.ckpt``), with clear errors."""
+_STATE_KEYS = ("config", "model", "optimizer", "epoch", "batch_index", "step", "best_val",
+               "history", "val_history")
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A training checkpoint's state (``last.ckpt``, ``best.ckpt``) on CPU, read without
+    running pickled code (:func:`~dgcloc.io.safe_load.load_torch_file`), with clear errors."""
     path = Path(path)
-    if not path.exists():
-        raise DgclocError("checkpoint not found", path)
-    try:
-        state = torch.load(path, map_location=device, weights_only=False)
-    except Exception as err:  # a truncated or foreign file
-        raise DgclocError(f"cannot read training checkpoint ({err})", path) from None
+    state = load_torch_file(path, "training checkpoint")
     if not isinstance(state, dict) or state.get("format") != "dgcloc-train":
         raise DgclocError("not a dgcloc training checkpoint", path)
+    if isinstance(state.get("config"), TrainConfig):
+        state["config"] = asdict(state["config"])
+    missing = [k for k in _STATE_KEYS if k not in state]
+    if missing:
+        raise DgclocError(f"training checkpoint lacks {missing}", path)
+    if not isinstance(state["config"], dict) or not isinstance(state["model"], dict):
+        raise DgclocError("training checkpoint has a malformed config or model", path)
     return state
 
 
@@ -122,8 +130,12 @@ def export_weights(checkpoint: Path, weights: Path, half: bool = False) -> int:
     """Write a training checkpoint's model as a weights file (what ``--weights`` loads;
     ``half``: float16 storage, as the shipped weights). Returns the checkpoint's step."""
     state = load_checkpoint(checkpoint)
-    model = DGCGNN(DGCGNNConfig(**state["config"].get("model", {})))
-    model.load_state_dict(state["model"])
+    try:
+        model = DGCGNN(DGCGNNConfig(**state["config"].get("model", {})))
+        model.load_state_dict(state["model"])
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise DgclocError(f"checkpoint does not fit the model ({first_line(exc)})",
+                          checkpoint) from None
     save_matcher(model.eval(), weights, half=half)
     return int(state["step"])
 
@@ -227,9 +239,13 @@ class Trainer:
         return path
 
     def resume(self, path: Path) -> None:
-        state = load_checkpoint(path, self.device)
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        state = load_checkpoint(path)  # on CPU; load_state_dict moves it to the model's device
+        try:
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (TypeError, ValueError, RuntimeError, KeyError) as exc:
+            raise DgclocError(f"checkpoint does not fit this run ({first_line(exc)})",
+                              path) from None
         for group in self.optimizer.param_groups:  # the config's lr wins, e.g. to fine-tune
             group["lr"] = self.cfg.lr
         self.epoch, self.batch_index, self.step = (state[k] for k in ("epoch", "batch_index",
