@@ -8,6 +8,7 @@ in-memory order is ``(x, y, z, w)`` and is converted only at the boundary.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -112,6 +113,21 @@ def rotation_angle_deg(a_from_b: Rigid3d, c_from_b: Rigid3d) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+# Larger is surely a typo (and pycolmap cannot even hold sizes beyond 64 bits).
+_MAX_IMAGE_SIDE = 1_000_000
+
+
+@functools.cache
+def _model_params(model: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """Parameter names and focal-length indices of a COLMAP camera model, from pycolmap."""
+    model_id = pycolmap.CameraModelId.__members__.get(model)
+    if model_id is None or model_id == pycolmap.CameraModelId.INVALID:
+        raise ValueError(f"unknown camera model {model!r}")
+    camera = pycolmap.Camera.create_from_model_id(1, model_id, 1.0, 1, 1)
+    names = tuple(n.strip() for n in camera.params_info.split(","))
+    return names, tuple(camera.focal_length_idxs())
+
+
 @dataclass(frozen=True)
 class Camera:
     """A COLMAP camera (model name, image size, parameters) as in hloc query lists."""
@@ -123,18 +139,24 @@ class Camera:
 
     def __post_init__(self):
         object.__setattr__(self, "params", tuple(float(p) for p in self.params))
-        if not all(math.isfinite(p) for p in self.params):
-            raise ValueError(f"non-finite camera parameters {list(self.params)}")
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"invalid image size {self.width}x{self.height}")
-        expected = pycolmap.CameraModelId.__members__.get(self.model)
-        if expected is None:
-            raise ValueError(f"unknown camera model {self.model!r}")
-        n_params = pycolmap.Camera.create_from_model_id(1, expected, 1.0, 1, 1).params.size
-        if len(self.params) != n_params:
+        if not (0 < self.width <= _MAX_IMAGE_SIDE and 0 < self.height <= _MAX_IMAGE_SIDE):
             raise ValueError(
-                f"camera model {self.model} takes {n_params} parameters, got {len(self.params)}"
+                f"invalid image size {self.width}x{self.height}: width and height must be "
+                f"between 1 and {_MAX_IMAGE_SIDE:,} pixels"
             )
+        names, focal_idxs = _model_params(self.model)
+        if len(self.params) != len(names):
+            raise ValueError(
+                f"camera model {self.model} takes {len(names)} parameters "
+                f"({', '.join(names)}), got {len(self.params)}"
+            )
+        for name, value in zip(names, self.params, strict=True):
+            if not math.isfinite(value):
+                raise ValueError(f"non-finite camera parameter {name} = {value}")
+        # A zero focal length divides by zero later; a negative one flips the pose by 180°.
+        for i in focal_idxs:
+            if self.params[i] <= 0:
+                raise ValueError(f"focal length {names[i]} must be > 0, got {self.params[i]:g}")
 
     @classmethod
     def from_pycolmap(cls, camera: pycolmap.Camera) -> Camera:

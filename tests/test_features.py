@@ -95,3 +95,52 @@ def test_bad_images_fail_clearly_and_leave_no_output(tmp_path, make, msg):
         features.main(images, out, names=["good.png", "bad.png"], progress=False)
     assert "bad.png" in str(err.value)
     assert not out.exists() and not list(tmp_path.glob(".features.h5.*"))
+
+
+def _photo_bytes(ext: str) -> bytes:
+    """A real photo from the demo set, re-encoded."""
+    src = _demo_dir() / features.list_images(_demo_dir())[0]
+    ok, data = cv2.imencode(ext, cv2.resize(cv2.imread(str(src)), (320, 240)))
+    assert ok
+    return data.tobytes()
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+@pytest.mark.parametrize("cut", ["half", "end"])
+def test_truncated_images_are_refused(tmp_path, ext, cut):
+    data = _photo_bytes(ext)
+    path = tmp_path / f"photo{ext}"
+    path.write_bytes(data)
+    assert features.read_image_rgb(path).shape == (240, 320, 3)
+    # Half the file, or only its end marker (FF D9 / the IEND chunk) missing.
+    end_marker = 2 if ext == ".jpg" else 12
+    path.write_bytes(data[: len(data) // 2] if cut == "half" else data[:-end_marker])
+    with pytest.raises(DgclocError, match="truncated image") as err:
+        features.read_image_rgb(path)
+    assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+def test_bytes_after_the_end_of_an_image_are_fine(tmp_path, ext):
+    path = tmp_path / f"photo{ext}"
+    # Trailing bytes (even a stray start-of-image marker) do not make it truncated.
+    path.write_bytes(_photo_bytes(ext) + b"\xff\xd8 trailer")
+    assert features.read_image_rgb(path).shape == (240, 320, 3)
+
+
+def test_read_image_decodes_like_imread():
+    path = _demo_dir() / features.list_images(_demo_dir())[0]
+    expected = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(features.read_image_rgb(path), expected)
+
+
+@pytest.mark.parametrize("name, msg", [("../good.png", "outside the image folder"),
+                                       ("/abs/good.png", "absolute path")])
+def test_main_refuses_unsafe_names(tmp_path, name, msg):
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "good.png"), blob_image([(40, 30), (100, 70)]))
+    with pytest.raises(DgclocError, match=msg) as err:
+        features.main(images, tmp_path / "features.h5", names=["good.png", name], progress=False)
+    assert repr(name) in str(err.value)
+    assert not (tmp_path / "features.h5").exists()

@@ -80,11 +80,39 @@ def test_camera_pixel_convention_and_distortion(rng):
         ("PINHOLE", (500, 500, 320, float("nan")), "non-finite"),
         ("PINHOLE", (500, 320, 240), "takes 4 parameters"),
         ("NOT_A_MODEL", (1, 2, 3), "unknown camera model"),
+        ("INVALID", (1, 2, 3), "unknown camera model"),
+        ("SIMPLE_RADIAL", (0, 320, 240, 0.01), "focal length f must be > 0, got 0"),
+        ("SIMPLE_PINHOLE", (-50, 320, 240), "focal length f must be > 0, got -50"),
+        ("PINHOLE", (500, -0.0, 320, 240), "focal length fy must be > 0, got -0"),
+        ("OPENCV", (-1, 500, 320, 240, 0, 0, 0, 0), "focal length fx must be > 0"),
+        ("PINHOLE", (500, 500, float("inf"), 240), "non-finite camera parameter cx = inf"),
     ],
 )
 def test_camera_rejects_bad_intrinsics(model, params, msg):
     with pytest.raises(ValueError, match=msg):
         Camera(model, 640, 480, params)
+
+
+@pytest.mark.parametrize("model", [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"])
+def test_camera_focal_lengths_come_from_pycolmap(model):
+    """Every model's focal lengths (and only those) must be positive."""
+    reference = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.__members__[model],
+                                                     500.0, 640, 480)
+    params = list(reference.params)
+    Camera(model, 640, 480, params)
+    for i in range(len(params)):
+        changed = [-p if j == i else p for j, p in enumerate(params)]
+        if i in reference.focal_length_idxs():
+            with pytest.raises(ValueError, match="focal length"):
+                Camera(model, 640, 480, changed)
+        else:
+            Camera(model, 640, 480, changed)
+
+
+@pytest.mark.parametrize("size", [(0, 480), (640, -1), (10**20, 480)])
+def test_camera_rejects_bad_image_size(size):
+    with pytest.raises(ValueError, match="invalid image size"):
+        Camera("PINHOLE", *size, (500, 500, 320, 240))
 
 
 def test_camera_round_trip_pycolmap():

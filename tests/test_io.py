@@ -13,6 +13,8 @@ from dgcloc.io.features import (
 )
 from dgcloc.io.matches import QueryMatches, read_all_matches, write_query_matches
 from dgcloc.io.text import (
+    check_image_name,
+    read_image_list,
     read_pairs,
     read_poses,
     read_query_list,
@@ -103,6 +105,32 @@ def test_query_list_round_trip(tmp_path):
         (read_query_list, "q.jpg PINHOLE 640 480 500 500 320\n", "takes 4 parameters"),
         (read_query_list, "q.jpg FISHEYE9 640 480 500 500 320 240\n", "unknown camera model"),
         (read_query_list, "# only a comment\n", "no queries"),
+        (read_query_list, "q.jpg PINHOLE abc 480 500 500 320 240\n",
+         "line 1: width 'abc' is not an integer"),
+        (read_query_list, "q.jpg PINHOLE 640 4.5 500 500 320 240\n",
+         "line 1: height '4.5' is not an integer"),
+        (read_query_list, "q.jpg PINHOLE 640 480 500 five 320 240\n",
+         "line 1: camera parameter 'five' is not a number"),
+        (read_query_list, "\n# c\nq.jpg SIMPLE_RADIAL 640 480 -50 320 240 0\n",
+         "line 3: focal length f must be > 0, got -50"),
+        (read_query_list, "q.jpg PINHOLE 640 480 0 500 320 240\n", "line 1: focal length fx"),
+        (read_query_list, "q.jpg PINHOLE 0 480 500 500 320 240\n", "line 1: invalid image size"),
+        (read_query_list, "a.jpg PINHOLE 640 480 500 500 320 240\n\n"
+                          "b.jpg PINHOLE 640 480 500 500 320 240\n"
+                          "a.jpg PINHOLE 640 480 500 500 320 240\n",
+         "line 4: query 'a.jpg' is already listed on line 1"),
+        (read_query_list, "../q.jpg PINHOLE 640 480 500 500 320 240\n", "line 1: image name"),
+        (read_pairs, "q.jpg d1.jpg\nq.jpg /abs/d2.jpg\n", "line 2: image name '/abs/d2.jpg'"),
+        (read_pairs, "q.jpg ../d.jpg\n", "line 1: image name '../d.jpg' points outside"),
+        (read_pairs, "q.jpg d1.jpg 0.93\n", "got 3 fields"),
+        (read_poses, "q.jpg 1 0 0 0 1 2 3\nq.jpg 1 0 0 0 1 2 3\n",
+         "line 2: pose of 'q.jpg' is already given on line 1"),
+        (read_poses, "q.jpg 1 0 0 0 1 two 3\n", "line 1: pose value 'two' is not a number"),
+        (read_poses, "q.jpg 1 0 0 inf 1 2 3\n", "line 1: non-finite"),
+        (read_poses, "q.jpg -0 0 0 0 1 2 3\n", "line 1: invalid quaternion"),
+        (read_poses, "C:q.jpg 1 0 0 0 1 2 3\n", "line 1: image name 'C:q.jpg' is an absolute"),
+        (read_image_list, "a.jpg\n\n../b.jpg\n", "line 3: image name '../b.jpg' points outside"),
+        (read_image_list, "# nothing\n\n", "no image names listed"),
     ],
 )
 def test_malformed_lines_name_file_and_line(tmp_path, reader, text, msg):
@@ -111,6 +139,115 @@ def test_malformed_lines_name_file_and_line(tmp_path, reader, text, msg):
     with pytest.raises(DgclocError, match=msg) as err:
         reader(path)
     assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "name, msg",
+    [
+        ("", "empty image name"),
+        ("/data/q.jpg", "absolute path"),
+        ("C:/q.jpg", "absolute path"),
+        ("c:q.jpg", "absolute path"),
+        ("..", "outside the image folder"),
+        ("db/../../q.jpg", "outside the image folder"),
+        ("db\\q.jpg", "separate folders with '/'"),
+        ("my q.jpg", "whitespace"),
+        ("q.jpg\t", "whitespace"),
+        ("q\x00.jpg", "control character"),
+        ("q\x1b[31m.jpg", "control character"),
+        ("./q.jpg", "'.' folder component"),
+        ("db//q.jpg", "empty or '.' folder component"),
+        ("db/", "empty or '.' folder component"),
+        ("#q.jpg", "comment"),
+    ],
+)
+def test_image_name_check_refuses_unsafe_names(name, msg):
+    with pytest.raises(DgclocError, match=msg) as err:
+        check_image_name(name, "list.txt")
+    assert str(err.value).startswith("list.txt: ")
+
+
+@pytest.mark.parametrize("name", ["q.jpg", "db/seq-01/frame-000000.color.png", "..q.jpg",
+                                  "a..b/c.d", "déjà_vu/東京.jpg", "img:2.jpg"])
+def test_image_name_check_accepts_relative_names(name):
+    assert check_image_name(name) == name
+
+
+def test_writers_refuse_names_they_could_not_read_back(tmp_path):
+    pose = Rigid3d()
+    cam = Camera("PINHOLE", 640, 480, (500, 500, 320, 240))
+    with pytest.raises(DgclocError, match="whitespace"):
+        write_pairs(tmp_path / "pairs.txt", {"q.jpg": ["my db.jpg"]})
+    with pytest.raises(DgclocError, match="comment"):
+        write_poses(tmp_path / "poses.txt", {"#q.jpg": pose})
+    with pytest.raises(DgclocError, match="absolute"):
+        write_query_list(tmp_path / "queries.txt", {"/q.jpg": cam})
+    assert not list(tmp_path.iterdir())
+
+
+def test_pairs_repeated_lines_are_dropped_with_one_warning(tmp_path, caplog):
+    path = tmp_path / "pairs.txt"
+    path.write_text("q1.jpg d3.jpg\nq1.jpg d1.jpg\nq1.jpg d3.jpg\nq2.jpg d1.jpg\n"
+                    "q1.jpg d1.jpg\nq1.jpg d2.jpg\n")
+    with caplog.at_level("WARNING", logger="dgcloc"):
+        assert read_pairs(path) == {"q1.jpg": ["d3.jpg", "d1.jpg", "d2.jpg"], "q2.jpg": ["d1.jpg"]}
+    [record] = caplog.records
+    assert str(path) in record.getMessage() and "2 repeated pairs" in record.getMessage()
+    caplog.clear()
+    path.write_text("q.jpg d.jpg\nq.jpg d.jpg\n")
+    with caplog.at_level("WARNING", logger="dgcloc"):
+        read_pairs(path)
+    assert "1 repeated pair " in caplog.records[0].getMessage()
+
+
+def test_image_list_first_column_without_repeats(tmp_path, caplog):
+    path = tmp_path / "list.txt"
+    path.write_text("b.jpg PINHOLE 640 480 500 500 320 240\n# c.jpg\na.jpg\nb.jpg\n")
+    with caplog.at_level("WARNING", logger="dgcloc"):
+        assert read_image_list(path) == ["b.jpg", "a.jpg"]
+    [record] = caplog.records
+    assert str(path) in record.getMessage() and "1 repeated image name" in record.getMessage()
+
+
+def test_pairs_self_pair_is_kept_with_a_warning(tmp_path, caplog):
+    path = tmp_path / "pairs.txt"
+    path.write_text("q.jpg q.jpg\nq.jpg d.jpg\n")
+    with caplog.at_level("WARNING", logger="dgcloc"):
+        assert read_pairs(path) == {"q.jpg": ["q.jpg", "d.jpg"]}
+    [record] = caplog.records
+    assert "1 self-pair " in record.getMessage()
+
+
+def test_pairs_without_problems_do_not_warn(tmp_path, caplog):
+    path = tmp_path / "pairs.txt"
+    write_pairs(path, {"q.jpg": ["a.jpg", "b.jpg"]})
+    with caplog.at_level("WARNING", logger="dgcloc"):
+        read_pairs(path)
+    assert not caplog.records
+
+
+def test_poses_keep_the_direction_of_huge_or_tiny_quaternions(tmp_path):
+    path = tmp_path / "poses.txt"
+    path.write_text("big.jpg 1e300 1e300 0 0 0 0 0\ntiny.jpg 1e-300 1e-300 0 0 0 0 0\n")
+    expected = Rigid3d.from_quat_wxyz([1, 1, 0, 0], [0, 0, 0]).rotation
+    for pose in read_poses(path).values():
+        np.testing.assert_allclose(pose.rotation, expected, atol=1e-12)
+
+
+def test_text_files_line_numbers_encoding_and_bom(tmp_path):
+    path = tmp_path / "pairs.txt"
+    path.write_bytes(b"q.jpg a.jpg\nq.jpg \xff.jpg\n")
+    with pytest.raises(DgclocError, match="line 2: not UTF-8 text"):
+        read_pairs(path)
+    # A byte-order mark (Windows editors) is not part of the first name.
+    path.write_bytes("\ufeffq.jpg a.jpg\n".encode())
+    assert read_pairs(path) == {"q.jpg": ["a.jpg"]}
+    # Lines are counted at newlines only, as editors count them.
+    path.write_text("q.jpg a.jpg\x0c\nq.jpg\n")
+    with pytest.raises(DgclocError, match="line 2: expected 'query_name db_name', got 1 field$"):
+        read_pairs(path)
+    with pytest.raises(DgclocError, match="file not found"):
+        read_poses(tmp_path)
 
 
 def test_missing_text_file(tmp_path):

@@ -572,10 +572,12 @@ def nvm_to_model(
             raise DgclocError(f"no image size for NVM image {name!r}: give image_dir or "
                               "image_sizes")
     wh = np.array(sizes, dtype=np.float64).reshape(-1, 2)
-    cameras = {
-        i + 1: Camera("SIMPLE_RADIAL", int(w), int(h), (f, w / 2, h / 2, -r))
-        for i, (f, (w, h), r) in enumerate(zip(nvm.focal, wh, nvm.radial, strict=True))
-    }
+    cameras = {}
+    for i, (f, (w, h), r) in enumerate(zip(nvm.focal, wh, nvm.radial, strict=True)):
+        try:
+            cameras[i + 1] = Camera("SIMPLE_RADIAL", int(w), int(h), (f, w / 2, h / 2, -r))
+        except ValueError as err:
+            raise DgclocError(f"NVM camera of image {names[i]!r}: {err}") from None
     order = np.lexsort((np.arange(len(nvm.obs_image)), nvm.obs_image))
     counts = np.bincount(nvm.obs_image, minlength=len(names))
     poses = [nvm.cam_from_world(i) for i in range(len(names))]
