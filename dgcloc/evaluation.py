@@ -8,7 +8,7 @@
 
 Reporting both side by side keeps numbers comparable with either family of papers.
 Thresholds are in scene units (metres for 7Scenes and Cambridge); the caller names them.
-This module is pure numpy and does no I/O.
+This module is pure numpy and does no I/O; it only warns through :mod:`dgcloc.log`.
 """
 
 from __future__ import annotations
@@ -17,11 +17,13 @@ import math
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Rigid3d, camera_center, rotation_angle_deg
+from dgcloc.log import logger
 
 FORMAT = "dgcloc.evaluation/1"
 QUANTILES = (0.25, 0.5, 0.75)
@@ -260,10 +262,21 @@ class Evaluation:
         The summaries are recomputed from the per-query rows: a null in a summary cannot
         tell inf from nan, but the row conventions can, so the round trip is exact.
         """
-        if d.get("format") != FORMAT:
-            raise DgclocError(f"not a {FORMAT} record (format={d.get('format')!r})")
-        thresholds = [(float(t["translation"]), float(t["rotation_deg"])) for t in d["thresholds"]]
-        queries = [QueryError.from_dict(q) for q in d["queries"]]
+        if not isinstance(d, Mapping) or d.get("format") != FORMAT:
+            found = d.get("format") if isinstance(d, Mapping) else None
+            what = "no format" if found is None else f"format {str(found)!r}"
+            raise DgclocError(f"not a {FORMAT} record ({what})")
+        try:
+            thresholds = [
+                (float(t["translation"]), float(t["rotation_deg"])) for t in d["thresholds"]
+            ]
+            queries = [QueryError.from_dict(q) for q in d["queries"]]
+        except KeyError as e:
+            raise DgclocError(f"incomplete {FORMAT} record (no {e.args[0]!r} entry)") from None
+        except (TypeError, ValueError):
+            raise DgclocError(
+                f"broken {FORMAT} record (a threshold or query row has a wrong value)"
+            ) from None
         return cls.from_queries(queries, thresholds)
 
 
@@ -272,25 +285,79 @@ def evaluate_poses(
     ground_truth: Mapping[str, Rigid3d],
     query_names: Sequence[str] | None = None,
     thresholds: ThresholdsLike = DEFAULT_THRESHOLDS,
+    *,
+    gt_path: Path | str | None = None,
 ) -> Evaluation:
     """Evaluate ``cam_from_world`` estimates against ground truth under both protocols.
 
     ``query_names`` defaults to the sorted ground-truth names (the test list). A query
-    absent from ``estimates`` failed, as in hloc; estimates without ground truth are ignored.
+    absent from ``estimates`` failed, as in hloc. Estimates without ground truth are left
+    out with a warning (see :func:`check_estimate_names`); ``gt_path`` names the
+    ground-truth file in errors.
     """
     names = sorted(ground_truth) if query_names is None else list(query_names)
     if not names:
-        raise DgclocError("no queries to evaluate")
+        raise DgclocError("no queries to evaluate", gt_path)
     dupes = sorted(n for n, c in Counter(names).items() if c > 1)
     if dupes:
-        raise DgclocError(f"duplicate query names: {dupes[:5]}")
-    missing_gt = [n for n in names if n not in ground_truth]
-    if missing_gt:
-        raise DgclocError(
-            f"{len(missing_gt)} queries have no ground-truth pose, e.g. {missing_gt[:3]}"
-        )
+        shown = ", ".join(repr(n) for n in dupes[:5])
+        raise DgclocError(f"duplicate query names: {shown}{', ...' if len(dupes) > 5 else ''}")
+    check_gt_coverage(names, ground_truth, gt_path)
+    check_estimate_names(estimates, ground_truth, gt_path)
     queries = [pose_error(n, estimates.get(n), ground_truth[n]) for n in names]
     return Evaluation.from_queries(queries, thresholds)
+
+
+def check_gt_coverage(
+    queries: Iterable[str], gt: Mapping[str, object], gt_path: Path | str | None = None
+) -> None:
+    """Fail before any work if a query has no ground-truth pose: it could only count as a
+    failure, and usually means the query list and the ground truth name images differently."""
+    names = list(dict.fromkeys(queries))
+    missing = [n for n in names if n not in gt]
+    if not missing:
+        return
+    if len(names) == 1:
+        what = f"query {missing[0]!r} has no ground-truth pose"
+    elif len(missing) == len(names):
+        what = f"none of the {len(names)} queries has a ground-truth pose, e.g. {missing[0]!r}"
+    else:
+        verb = "has" if len(missing) == 1 else "have"
+        what = (
+            f"{len(missing)} of {len(names)} queries {verb} no ground-truth pose, "
+            f"e.g. {missing[0]!r}"
+        )
+    raise DgclocError(
+        f"{what}; check that the query list and the ground truth use the same image names",
+        gt_path,
+    )
+
+
+def check_estimate_names(
+    estimates: Iterable[str], gt: Mapping[str, object], gt_path: Path | str | None = None
+) -> None:
+    """Warn about estimated poses the ground truth does not name (they cannot be scored);
+    if it names none of them, the two files belong to different scenes or naming schemes."""
+    names = list(dict.fromkeys(estimates))
+    unknown = [n for n in names if n not in gt]
+    if not unknown:
+        return
+    hint = "check that the poses and the ground truth use the same image names"
+    if len(unknown) == len(names):
+        what = (
+            f"the only estimated pose, {unknown[0]!r}, is not in the ground truth"
+            if len(names) == 1
+            else f"none of the {len(names)} estimated poses is in the ground truth, "
+            f"e.g. {unknown[0]!r}"
+        )
+        raise DgclocError(f"{what}; {hint}", gt_path)
+    verb = "has" if len(unknown) == 1 else "have"
+    where = f" in {gt_path}" if gt_path is not None else ""
+    logger.warning(
+        f"{len(unknown)} of {len(names)} estimated poses {verb} no ground-truth pose{where} "
+        f"and {'is' if len(unknown) == 1 else 'are'} not evaluated, e.g. {unknown[0]!r}; "
+        f"{hint}"
+    )
 
 
 def reprojection_auc(
@@ -332,13 +399,19 @@ def matching_precision(n_inliers: Sequence[int], n_matches: Sequence[int]) -> fl
     inl = np.asarray(n_inliers, dtype=np.float64).ravel()
     mat = np.asarray(n_matches, dtype=np.float64).ravel()
     if inl.shape != mat.shape:
-        raise ValueError(f"{inl.size} inlier counts for {mat.size} match counts")
+        raise ValueError(
+            f"{_plural(inl.size, 'inlier count')} for {_plural(mat.size, 'match count')}"
+        )
     if inl.size == 0:
         return math.nan
     if np.any(inl > mat) or np.any(inl < 0):
         raise ValueError("inlier counts must lie between 0 and the match count")
     ratio = np.divide(inl, mat, out=np.zeros_like(inl), where=mat > 0)
     return 100.0 * float(np.mean(ratio))
+
+
+def _plural(n: int, singular: str, plural: str | None = None) -> str:
+    return f"{n} {singular if n == 1 else plural or singular + 's'}"
 
 
 def _finite_or_none(x: float) -> float | None:

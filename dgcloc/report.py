@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from dgcloc.errors import DgclocError
@@ -48,19 +49,24 @@ def write_report(
     units: str,
     timings: Mapping[str, float] | None = None,
     extra: Mapping[str, object] | None = None,
+    notes: Sequence[str] = (),
 ) -> dict[str, Path]:
     """Write report.json, report.md and error_curves.png into ``out_dir``, each atomically.
 
     ``timings`` are seconds per pipeline stage; ``extra`` holds run facts (matcher name,
     map size, ...) and must be JSON-serialisable (numpy scalars and paths are converted).
+    ``notes`` are the protocol caveats of the run (how the model was built, retrieval,
+    ...), so a number is never read without them.
     """
     out_dir = Path(out_dir)
     paths = {"json": out_dir / JSON_NAME, "md": out_dir / MD_NAME, "png": out_dir / PNG_NAME}
     timings = {str(k): float(v) for k, v in (timings or {}).items()}
+    notes = clean_notes(notes)
     record = {
         "title": title,
         "units": units,
         "protocols": dict(PROTOCOL_NOTES),
+        "notes": notes,
         "timings": timings,
         "extra": _jsonable(dict(extra or {})),
         **evaluation.to_dict(),
@@ -69,9 +75,18 @@ def write_report(
     _write_error_curves(evaluation, paths["png"], units=units)
     write_text_atomic(paths["json"], text)
     write_text_atomic(
-        paths["md"], _markdown(evaluation, title, units, timings, record["extra"], PNG_NAME)
+        paths["md"],
+        _markdown(evaluation, title, units, timings, record["extra"], notes, PNG_NAME),
     )
     return paths
+
+
+def clean_notes(notes: Sequence[str] | str) -> list[str]:
+    """Notes as a list of non-empty one-line strings; a lone string is one note, not letters."""
+    if isinstance(notes, str):
+        notes = [notes]
+    cleaned = [" ".join(str(n).split()) for n in notes]
+    return [n for n in cleaned if n]
 
 
 def load_report(path: Path) -> dict:
@@ -79,12 +94,58 @@ def load_report(path: Path) -> dict:
     path = Path(path)
     if path.is_dir():
         path = path / JSON_NAME
+    record = _read_json(path, "report")
+    if not isinstance(record, dict):
+        raise DgclocError("not a dgcloc report (expected a JSON object)", path)
+    return record
+
+
+def read_pose_log(path: Path) -> dict:
+    """Read and check a poses_log.json (``pipeline.write_pose_outputs``), so a wrong file
+    stops with one line instead of a traceback wherever the log is used."""
+    path = Path(path)
+    log = _read_json(path, "pose log")
+    if not isinstance(log, dict):
+        raise DgclocError("not a pose log (expected a JSON object with pnp and queries)", path)
+    for key, kind, article in (("pnp", dict, "an object"), ("queries", list, "a list")):
+        if key not in log:
+            raise DgclocError(f"not a pose log (no {key!r} entry)", path)
+        if not isinstance(log[key], kind):
+            raise DgclocError(f"{key!r} must be {article} in a pose log", path)
+    for i, q in enumerate(log["queries"], 1):
+        if not isinstance(q, dict):
+            raise DgclocError(f"query entry {i} is not an object", path)
+        name = q.get("name")
+        if not isinstance(name, str) or not name:
+            raise DgclocError(f"query entry {i} has no image name", path)
+        t = q.get("time_s")
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 <= t < math.inf:
+            raise DgclocError(f"query {name!r} has no valid time_s (seconds, >= 0)", path)
+    return log
+
+
+def localize_time(log: Mapping[str, object]) -> float:
+    """Summed PnP seconds of a :func:`read_pose_log` log: the localize stage's own time."""
+    return float(sum(q["time_s"] for q in log["queries"]))
+
+
+def _read_json(path: Path, what: str) -> object:
     try:
-        return json.loads(path.read_text())
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise DgclocError("report not found", path) from None
+        raise DgclocError(f"{what} not found", path) from None
+    except IsADirectoryError:
+        raise DgclocError(f"{what} is a folder, expected a JSON file", path) from None
+    except UnicodeDecodeError:
+        raise DgclocError("not valid JSON (not UTF-8 text)", path) from None
+    except OSError as e:
+        raise DgclocError(f"cannot read {what} ({e.strerror or 'read error'})", path) from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as e:
         raise DgclocError(f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+    except RecursionError:
+        raise DgclocError("not valid JSON (nested too deeply)", path) from None
 
 
 def print_report(
@@ -94,24 +155,30 @@ def print_report(
     units: str,
     console: Console | None = None,
     timings: Mapping[str, float] | None = None,
+    notes: Sequence[str] = (),
 ) -> None:
-    """Print both protocols (and the stage timings) as rich tables."""
+    """Print both protocols (and the stage timings) as rich tables, then the protocol notes."""
     console = console or Console()
-    table = Table(title=title)
+    table = Table(title=escape(title))
     table.add_column("metric")
     for p in PROTOCOLS:
         table.add_column(p, justify="right")
     for label, values in _summary_rows(evaluation, units):
-        table.add_row(label, *values)
+        table.add_row(escape(label), *values)
     console.print(table)
     if timings:
         t_table = Table(title="timings")
         t_table.add_column("stage")
         t_table.add_column("seconds", justify="right")
         for stage, seconds in timings.items():
-            t_table.add_row(str(stage), f"{float(seconds):.2f}")
+            t_table.add_row(escape(str(stage)), f"{float(seconds):.2f}")
         t_table.add_row("total", f"{sum(float(s) for s in timings.values()):.2f}")
         console.print(t_table)
+    notes = clean_notes(notes)
+    if notes:
+        console.print("protocol notes:", markup=False)
+        for note in notes:
+            console.print(f"  - {note}", markup=False, highlight=False)
 
 
 def comparison_table(
@@ -165,6 +232,7 @@ def _markdown(
     units: str,
     timings: Mapping[str, float],
     extra: Mapping[str, object],
+    notes: Sequence[str],
     png_name: str,
 ) -> str:
     out = [f"# {title}", ""]
@@ -174,6 +242,9 @@ def _markdown(
         "",
     ]
     out += [f"- {note}" for note in PROTOCOL_NOTES.values()]
+    if notes:
+        out += ["", "## Protocol notes", ""]
+        out += [f"- {_md_escape(note)}" for note in notes]
     out += ["", "## Summary", ""]
     out.append(_md_row(["metric", *PROTOCOLS]))
     out.append(_md_row(["---", *(["---:"] * len(PROTOCOLS))]))

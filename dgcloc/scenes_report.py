@@ -2,9 +2,11 @@
 
 Input: the work directories of several runs (each with ``report.json`` from
 :func:`dgcloc.pipeline.run_scene`). Output: ``report.md`` that opens with the comparison
-table (median cm / ° per scene under both protocols, map size), then recall, the error
-curves of every scene and match pictures of chosen queries. Reference rows (e.g. the
-numbers a paper reports) come from a JSON file the user gives, so nothing is quoted that
+table (median translation / ° per scene under both protocols, map size), then each scene's
+protocol notes, recall, the error curves of every scene and match pictures of chosen
+queries. Translations are in cm only for runs in metres; other runs keep their own units
+(an SfM model's scale is arbitrary, so ×100 would invent centimetres). Reference rows (e.g.
+the numbers a paper reports) come from a JSON file the user gives, so nothing is quoted that
 was not measured or sourced.
 """
 
@@ -26,9 +28,17 @@ from .io.features import read_features
 from .io.matches import read_all_matches
 from .localize import PnPConfig, estimate_pose
 from .match import points_by_id
-from .report import load_report
+from .report import clean_notes, load_report, read_pose_log
 from .scene_map import SceneMap
 from .visualize import save_match_figure
+
+METRE_NAMES = frozenset({"m", "meter", "meters", "metre", "metres"})
+DEFAULT_UNITS = "scene units"
+
+
+def is_metres(units: str) -> bool:
+    """Whether a report's ``units`` label means metres (only then are cm shown)."""
+    return units.strip().lower() in METRE_NAMES
 
 
 @dataclass
@@ -42,49 +52,109 @@ class SceneRun:
 
     @classmethod
     def load(cls, name: str, workdir: Path) -> SceneRun:
-        record = load_report(Path(workdir) / "report.json")
+        path = Path(workdir) / "report.json"
+        record = load_report(path)
         if record.get("queries") is None:
             raise DgclocError("run has no evaluation (no ground truth)", workdir)
-        return cls(name, Path(workdir), record, Evaluation.from_dict(record))
+        units, notes = record.get("units", DEFAULT_UNITS), record.get("notes", [])
+        if not isinstance(units, str) or not units.strip():
+            raise DgclocError("'units' must be a non-empty text", path)
+        if not isinstance(notes, (str, list)) or not all(isinstance(n, str) for n in notes):
+            raise DgclocError("'notes' must be a list of texts", path)
+        try:
+            evaluation = Evaluation.from_dict(record)
+        except DgclocError as err:
+            raise DgclocError(str(err), path) from None
+        return cls(name, Path(workdir), record, evaluation)
+
+    @property
+    def units(self) -> str:
+        """The run's own translation units (thresholds and errors are in these)."""
+        return self.record.get("units", DEFAULT_UNITS).strip()
+
+    @property
+    def table_units(self) -> str:
+        return "cm" if is_metres(self.units) else self.units
+
+    @property
+    def table_scale(self) -> float:
+        return 100.0 if is_metres(self.units) else 1.0
+
+    @property
+    def notes(self) -> list[str]:
+        return clean_notes(self.record.get("notes", []))
+
+    @property
+    def extra(self) -> dict:
+        extra = self.record.get("extra")
+        return extra if isinstance(extra, dict) else {}
 
     @property
     def map_mb(self) -> float | None:
-        return (self.record.get("extra") or {}).get("map", {}).get("file_mb")
+        info = self.extra.get("map")
+        mb = info.get("file_mb") if isinstance(info, dict) else None
+        return float(mb) if isinstance(mb, (int, float)) and not isinstance(mb, bool) else None
 
 
-def _cm_deg(t: float, r: float, scale: float) -> str:
+def _t_deg(t: float, r: float, run: SceneRun) -> str:
     if not (math.isfinite(t) and math.isfinite(r)):
         return "–"
-    return f"{t * scale:.1f} / {r:.2f}"
+    if is_metres(run.units):
+        return f"{t * run.table_scale:.1f} / {r:.2f}"
+    return f"{t:.3g} / {r:.2f}"  # an SfM scale can be anything: keep 3 significant digits
 
 
-def comparison_table(runs: Sequence[SceneRun], reference: Mapping[str, Mapping[str, str]]
-                     | None = None, metres_to: float = 100.0) -> str:
-    """Rows = methods, columns = scenes; cells 'median t (cm) / median R (°)'."""
-    scenes = [r.name for r in runs]
+def _md(text: object) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def mixed_units(runs: Sequence[SceneRun]) -> bool:
+    return len({r.table_units for r in runs}) > 1
+
+
+def comparison_table(runs: Sequence[SceneRun],
+                     reference: Mapping[str, Mapping[str, str]] | None = None) -> str:
+    """Rows = methods, columns = scenes; cells 'median t / median R (°)', t in cm for runs in
+    metres and in the run's own units otherwise. Mixed units are named in each column."""
+    mixed = mixed_units(runs)
+    scenes = [f"{_md(r.name)} ({_md(r.table_units)})" if mixed else _md(r.name) for r in runs]
     lines = ["| method | " + " | ".join(scenes) + " |", "|" + "---|" * (len(scenes) + 1)]
     for protocol in ("hloc", "gomatch"):
-        cells = [_cm_deg(r.evaluation.summary(protocol).median_translation,
-                         r.evaluation.summary(protocol).median_rotation_deg, metres_to)
+        cells = [_t_deg(r.evaluation.summary(protocol).median_translation,
+                        r.evaluation.summary(protocol).median_rotation_deg, r)
                  for r in runs]
         lines.append(f"| dgcloc ({protocol} protocol) | " + " | ".join(cells) + " |")
     for method, row in (reference or {}).items():
-        lines.append(f"| {method} (reported) | "
-                     + " | ".join(str(row.get(s, "–")) for s in scenes) + " |")
+        lines.append(f"| {_md(method)} (reported) | "
+                     + " | ".join(_md(row.get(r.name, "–")) for r in runs) + " |")
     sizes = [f"{r.map_mb:.2f}" if r.map_mb is not None else "–" for r in runs]
     lines.append("| map size, MB (dgcloc) | " + " | ".join(sizes) + " |")
     return "\n".join(lines) + "\n"
 
 
-def recall_table(runs: Sequence[SceneRun], units: str = "m") -> str:
-    """Per scene, recall at that run's own thresholds (datasets use different ones)."""
+def table_caption(runs: Sequence[SceneRun]) -> str:
+    """The sentence above :func:`comparison_table` that says the translation unit."""
+    if mixed_units(runs):
+        return ("Median translation / rotation (°) per scene; each column names its translation "
+                "unit (cm for scenes in metres, otherwise the scene's own units).")
+    return f"Median translation ({runs[0].table_units}) / rotation (°) per scene."
+
+
+def recall_table(runs: Sequence[SceneRun]) -> str:
+    """Per scene, recall at that run's own thresholds and units (datasets use different ones)."""
     lines = ["| scene | localized | recall |", "|---|---|---|"]
     for r in runs:
         s = r.evaluation.hloc
-        cells = ", ".join(f"{t.label(units)} {100 * s.recall[t]:.1f} %"
+        cells = ", ".join(f"{t.label(r.units)} {100 * s.recall[t]:.1f} %"
                           for t in r.evaluation.thresholds)
-        lines.append(f"| {r.name} | {s.n_localized} / {s.n_queries} | {cells} |")
+        lines.append(f"| {_md(r.name)} | {s.n_localized} / {s.n_queries} | {_md(cells)} |")
     return "\n".join(lines) + "\n"
+
+
+def notes_section(runs: Sequence[SceneRun]) -> list[str]:
+    """Markdown lines of every scene's protocol notes; none when no run has any."""
+    lines = [f"- **{_md(r.name)}**: {_md(n)}" for r in runs for n in r.notes]
+    return ["## Protocol notes", "", *lines, ""] if lines else []
 
 
 def pick_queries(run: SceneRun, count: int) -> list[str]:
@@ -100,10 +170,15 @@ def pick_queries(run: SceneRun, count: int) -> list[str]:
 def draw_queries(run: SceneRun, names: Sequence[str], out_dir: Path, images: Path) -> list[Path]:
     """Match pictures of ``names`` from the run's files; RANSAC is seeded, so re-running it
     on the stored matches gives the run's own inliers and pose."""
-    log = json.loads((run.workdir / "poses_log.json").read_text())
-    cameras = {q["name"]: Camera(**q["camera"]) for q in log["queries"] if "camera" in q}
-    pnp = PnPConfig(**log["pnp"])
-    matcher = run.record.get("extra", {}).get("matcher", "sift-nn")
+    log_path = run.workdir / "poses_log.json"
+    log = read_pose_log(log_path)
+    try:
+        cameras = {q["name"]: Camera(**q["camera"]) for q in log["queries"] if "camera" in q}
+        pnp = PnPConfig(**log["pnp"])
+    except (TypeError, ValueError):
+        raise DgclocError("the cameras or PnP settings in this pose log cannot be read",
+                          log_path) from None
+    matcher = run.extra.get("matcher", "sift-nn")
     matches = read_all_matches(run.workdir / f"matches-{matcher}.h5")
     smap = SceneMap.load(run.workdir / "map.h5")
     paths = []
@@ -137,17 +212,15 @@ def write_scenes_report(
     loaded = [SceneRun.load(name, path) for name, path in runs.items()]
     if not loaded:
         raise DgclocError("no runs to report")
-    ref_rows = None
-    if reference is not None:
-        try:
-            ref_rows = json.loads(Path(reference).read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise DgclocError(f"cannot read reference rows ({err})", reference) from None
-    md = [f"# {title}", "", "Median translation (cm) / rotation (°) per scene.", "",
-          comparison_table(loaded, ref_rows), "",
+    ref_rows = None if reference is None else read_reference(Path(reference))
+    md = [f"# {title}", "", table_caption(loaded), "", comparison_table(loaded, ref_rows), "",
           "hloc protocol: camera-centre error, failures count as ∞; gomatch protocol: "
-          "‖t − t_gt‖ of world→camera translations over localized queries only.", "",
-          "## Recall (hloc protocol)", "", recall_table(loaded), "", "## Error curves", ""]
+          "‖t − t_gt‖ of world→camera translations over localized queries only.", ""]
+    if ref_rows and not all(is_metres(r.units) for r in loaded):
+        md += ["Reported rows are quoted as given (cm / ° in papers); they compare only with "
+               "scenes in metres.", ""]
+    md += notes_section(loaded)
+    md += ["## Recall (hloc protocol)", "", recall_table(loaded), "", "## Error curves", ""]
     for run in loaded:
         png = run.workdir / "error_curves.png"
         if png.exists():
@@ -157,7 +230,7 @@ def write_scenes_report(
     if pictures_per_scene > 0:
         md += ["## Matches (green: RANSAC inliers, red: outliers)", ""]
         for run in loaded:
-            root = (images or {}).get(run.name) or run.record.get("extra", {}).get("images")
+            root = (images or {}).get(run.name) or run.extra.get("images")
             if root is None or not Path(root).is_dir():
                 continue
             for path in draw_queries(run, pick_queries(run, pictures_per_scene), out_dir,
@@ -165,8 +238,29 @@ def write_scenes_report(
                 md += [f"![{path.stem}]({path.name})", ""]
     target = out_dir / "report.md"
     write_text_atomic(target, "\n".join(md))
-    summary = {r.name: {"hloc": r.evaluation.hloc.median_translation,
-                        "gomatch": r.evaluation.gomatch.median_translation} for r in loaded}
-    write_text_atomic(out_dir / "scenes.json", json.dumps(
-        summary, indent=2, default=lambda x: None if not np.isfinite(x) else x))
+    summary = {r.name: {"units": r.units,
+                        "hloc": _finite_or_none(r.evaluation.hloc.median_translation),
+                        "gomatch": _finite_or_none(r.evaluation.gomatch.median_translation)}
+               for r in loaded}
+    write_text_atomic(out_dir / "scenes.json", json.dumps(summary, indent=2, allow_nan=False))
     return target
+
+
+def read_reference(path: Path) -> dict[str, dict[str, str]]:
+    """The ``--reference`` rows ``{method: {scene: 'cm / deg'}}``, checked before use."""
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DgclocError("reference rows not found", path) from None
+    except (OSError, UnicodeDecodeError):
+        raise DgclocError("cannot read the reference rows", path) from None
+    except json.JSONDecodeError as e:
+        raise DgclocError(f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+    if not isinstance(rows, dict) or not all(isinstance(v, dict) for v in rows.values()):
+        raise DgclocError("reference rows must look like {\"method\": {\"scene\": \"cm / deg\"}}",
+                          path)
+    return {str(m): {str(k): str(v) for k, v in row.items()} for m, row in rows.items()}
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None

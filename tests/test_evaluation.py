@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 
 import numpy as np
@@ -14,6 +15,8 @@ from dgcloc.evaluation import (
     Evaluation,
     QueryError,
     RecallThreshold,
+    check_estimate_names,
+    check_gt_coverage,
     evaluate_poses,
     matching_precision,
     pose_error,
@@ -158,6 +161,67 @@ def test_evaluate_poses_failed_missing_and_extra():
         evaluate_poses(est, {})
 
 
+def test_check_gt_coverage():
+    gt = {f"q{i}.jpg": Rigid3d() for i in range(7)}
+    check_gt_coverage([f"q{i}.jpg" for i in range(7)], gt, "gt.txt")
+    check_gt_coverage({"q1.jpg": None}, gt)  # any iterable of names, e.g. a dict of cameras
+    queries = [f"q{i}.jpg" for i in range(7)] + ["x.jpg", "y.jpg", "z.jpg"]
+    with pytest.raises(DgclocError) as info:
+        check_gt_coverage(queries, gt, "gt.txt")
+    assert str(info.value).startswith(
+        "gt.txt: 3 of 10 queries have no ground-truth pose, e.g. 'x.jpg'; check that"
+    )
+    assert info.value.path.name == "gt.txt"
+    with pytest.raises(DgclocError, match="^1 of 8 queries has no ground-truth pose, e.g. 'x"):
+        check_gt_coverage(queries[:8], gt)
+    with pytest.raises(DgclocError, match="none of the 2 queries has a ground-truth pose"):
+        check_gt_coverage(["x.jpg", "y.jpg"], gt)
+    with pytest.raises(DgclocError, match="^query 'x.jpg' has no ground-truth pose"):
+        check_gt_coverage(["x.jpg"], gt)
+
+
+def test_evaluate_poses_names_not_in_gt(caplog):
+    gt = {"a.jpg": Rigid3d(), "b.jpg": Rigid3d()}
+    est = {"a.jpg": Rigid3d(), "c.jpg": Rigid3d()}
+    with caplog.at_level(logging.WARNING, logger="dgcloc"):
+        ev = evaluate_poses(est, gt, gt_path="gt.txt")
+    assert [q.localized for q in ev.queries] == [True, False]
+    [record] = [r for r in caplog.records if r.name == "dgcloc"]
+    assert record.levelno == logging.WARNING
+    assert record.getMessage() == (
+        "1 of 2 estimated poses has no ground-truth pose in gt.txt and is not evaluated, "
+        "e.g. 'c.jpg'; check that the poses and the ground truth use the same image names"
+    )
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="dgcloc"):
+        check_estimate_names(["a.jpg", "x", "y"], gt)
+        evaluate_poses({"a.jpg": None}, gt)  # a failed estimate is still a known name
+    [record] = caplog.records
+    assert record.getMessage().startswith("2 of 3 estimated poses have no ground-truth pose and")
+
+    # None of the names match: the wrong pair of files, not a run that failed everywhere.
+    wrong = {"seq1/frame-000000.png": Rigid3d(), "seq1/frame-000001.png": None}
+    with pytest.raises(DgclocError) as info:
+        evaluate_poses(wrong, gt, gt_path="gt.txt")
+    assert str(info.value).startswith(
+        "gt.txt: none of the 2 estimated poses is in the ground truth, "
+        "e.g. 'seq1/frame-000000.png'; check that"
+    )
+    with pytest.raises(DgclocError, match="only estimated pose, 'x', is not in the ground"):
+        evaluate_poses({"x": Rigid3d()}, gt, query_names=["a.jpg"])
+    assert len(evaluate_poses({}, gt).queries) == 2  # no estimates: all failed, no error
+
+
+def test_evaluate_poses_messages_are_plain():
+    gt = {"a": Rigid3d(), "b": Rigid3d()}
+    with pytest.raises(DgclocError) as info:
+        evaluate_poses({}, gt, query_names=["a", "b", "b", "a"])
+    assert str(info.value) == "duplicate query names: 'a', 'b'"
+    with pytest.raises(DgclocError) as info:
+        evaluate_poses({}, gt, query_names=["zzz"], gt_path="gt.txt")
+    assert str(info.value).startswith("gt.txt: query 'zzz' has no ground-truth pose;")
+
+
 def test_no_successful_query():
     ev = Evaluation.from_queries([QueryError.failed("x"), QueryError.failed("y")])
     assert math.isnan(ev.gomatch.median_translation)
@@ -185,6 +249,12 @@ def test_dict_round_trip_with_inf_and_nan():
         assert sa.recall == sb.recall
     with pytest.raises(DgclocError):
         Evaluation.from_dict({"format": "other"})
+    with pytest.raises(DgclocError, match=r"^not a dgcloc.evaluation/1 record \(no format\)$"):
+        Evaluation.from_dict({})
+    with pytest.raises(DgclocError, match="no 'queries' entry"):
+        Evaluation.from_dict({k: v for k, v in d.items() if k != "queries"})
+    with pytest.raises(DgclocError, match="wrong value"):
+        Evaluation.from_dict({**d, "queries": [{**d["queries"][0], "rotation_deg": "x"}]})
 
 
 def test_quantile_linear_matches_numpy_on_finite():
