@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import json
+import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from .errors import DgclocError
 
@@ -41,27 +43,47 @@ Bf16 = Annotated[bool, typer.Option(help="DGC-GNN in bfloat16 autocast (faster o
 
 
 def _matcher_options(matcher: str, weights, merge, match_threshold, bf16) -> dict:
+    """The matcher's options, checked now (before any stage runs) by building its config."""
+    from .matchers.dgcgnn import DGCGNNMatcherConfig
+
+    conf = DGCGNNMatcherConfig(weights=weights, merge=merge, threshold=match_threshold,
+                               bf16=bf16)
     if matcher != "dgcgnn":
+        given = [opt for opt, value, default in (
+            ("--weights", conf.weights, None), ("--merge", conf.merge, "after"),
+            ("--match-threshold", conf.threshold, 0.5), ("--bf16", conf.bf16, False))
+            if value != default]
+        if given:
+            raise DgclocError(f"{given[0]} is a DGC-GNN option; give --matcher dgcgnn, or "
+                              f"leave it out for {matcher}")
         return {}
-    if merge not in ("after", "before"):
-        raise DgclocError(f"--merge must be 'after' or 'before', got {merge!r}")
     return {"weights": weights, "merge": merge, "threshold": match_threshold, "bf16": bf16}
 
 
-def _out(path: Path | None, workdir: Path | None, default: str) -> Path:
-    if path is not None:
-        return path
+def _path(given: Path | None, workdir: Path | None, default: str, option: str) -> Path:
+    """``given``, or ``default`` inside ``--workdir``; ``option`` is how to give it directly."""
+    if given is not None:
+        return given
     if workdir is None:
-        raise DgclocError(f"give --output or --workdir (where {default} goes)")
+        raise DgclocError(f"give {option} or --workdir (where {default} is)")
     return workdir / default
 
 
+def _out(path: Path | None, workdir: Path | None, default: str) -> Path:
+    return _path(path, workdir, default, "--output")
+
+
 def _names(path: Path | None) -> list[str] | None:
+    """Image names of a list file (first column), checked like every other image name."""
     if path is None:
         return None
-    from .io.text import _lines
+    from .io.text import read_image_list
 
-    return [tokens[0] for _, tokens in _lines(path)]
+    return read_image_list(path)
+
+
+def _plural(n: int, one: str, many: str) -> str:
+    return f"{n} {one if n == 1 else many}"
 
 
 @app.command()
@@ -114,7 +136,7 @@ def map_(
         return
     if sfm is None:
         raise DgclocError("give --sfm MODEL_DIR (or --info MAP)")
-    feature_path = features or _out(None, workdir, "features.h5")
+    feature_path = _path(features, workdir, "features.h5", "--features")
     path = _out(output, workdir, "map.h5")
     holdout = holdout or []
     smap = scene_map.main(sfm, feature_path, path, exclude=holdout, max_align_px=max_align_px)
@@ -162,19 +184,25 @@ def pairs(
     """Pairs: covisibility between db images, or VLAD retrieval for --queries."""
     from . import pairs as pairs_stage
     from .io.text import read_query_list
+    from .match import load_inputs
+    from .options import COUNT, check_number
     from .scene_map import SceneMap
 
-    smap = SceneMap.load(map_path or _out(None, workdir, "map.h5"))
+    check_number("--topk", topk, COUNT)
+    map_file = _path(map_path, workdir, "map.h5", "--map")
     if queries is None:
+        smap = SceneMap.load(map_file)
         retrieval = pairs_stage.covisibility_pairs(smap, topk)
         path = _out(output, workdir, f"pairs-db-covis{topk}.txt")
     else:
-        feature_path = features or _out(None, workdir, "features.h5")
+        feature_path = _path(features, workdir, "features.h5", "--features")
         names = list(read_query_list(queries))
-        retrieval = pairs_stage.retrieval_pairs(feature_path, names, smap.image_names, topk)
+        _, smap = load_inputs(feature_path, map_file)
+        retrieval = pairs_stage.retrieval_pairs(feature_path, names, smap.image_names, topk,
+                                                progress=True)
         path = _out(output, workdir, "pairs-query.txt")
     pairs_stage.main(path, retrieval)
-    console.print(f"pairs: {path} ({sum(map(len, retrieval.values()))} pairs)")
+    console.print(f"pairs: {path} ({_plural(sum(map(len, retrieval.values())), 'pair', 'pairs')})")
 
 
 @app.command()
@@ -198,14 +226,17 @@ def match(
     from . import match as match_stage
     from . import matchers
     from .io.text import read_pairs, read_query_list
+    from .options import COUNT, check_number
 
+    check_number("--topk", topk, COUNT)
     path = _out(output, workdir, f"matches-{matcher}.h5")
     options = _matcher_options(matcher, weights, merge, match_threshold, bf16)
+    pair_file = _path(pairs_path, workdir, "pairs-query.txt", "--pairs")
     match_stage.main(
-        features or _out(None, workdir, "features.h5"),
-        map_path or _out(None, workdir, "map.h5"),
-        read_pairs(pairs_path or _out(None, workdir, "pairs-query.txt")),
-        read_query_list(queries), path, matchers.create(matcher, **options), topk,
+        _path(features, workdir, "features.h5", "--features"),
+        _path(map_path, workdir, "map.h5", "--map"),
+        read_pairs(pair_file), read_query_list(queries), path,
+        matchers.create(matcher, **options), topk, pairs_source=str(pair_file),
     )
     console.print(f"matches: {path}")
 
@@ -237,56 +268,108 @@ def localize(
     ] = None,
     features: Annotated[Path | None, typer.Option(help="features.h5 (stage mode).")] = None,
     map_path: Annotated[Path | None, typer.Option("--map", help="map.h5 (stage mode).")] = None,
+    output: Annotated[
+        Path | None,
+        typer.Option(help="Stage mode: poses file to write [default: poses-<matcher>.txt in "
+                          "--workdir, named after the matches file]; its log goes beside it."),
+    ] = None,
     matcher: Annotated[str, typer.Option(help="Matcher name.")] = "sift-nn",
-    topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+    topk: Annotated[
+        int | None,
+        typer.Option(help="Database images per query [default: 10, or the dataset protocol's]."),
+    ] = None,
     weights: Weights = None,
     merge: Merge = "after",
     match_threshold: MatchThreshold = 0.5,
     bf16: Bf16 = False,
-    solver: Annotated[str, typer.Option(help="opencv | pycolmap")] = "opencv",
-    method: Annotated[str, typer.Option(help="ap3p | p3p (opencv)")] = "ap3p",
+    solver: Annotated[
+        str | None, typer.Option(help="opencv | pycolmap [default: opencv].")
+    ] = None,
+    method: Annotated[str | None, typer.Option(help="ap3p | p3p (opencv) [default: ap3p].")] = None,
     max_error_px: Annotated[
-        float, typer.Option(help="RANSAC threshold in pixels (divided by the focal length).")
-    ] = 12.0,
-    iterations: Annotated[int, typer.Option(help="RANSAC iterations.")] = 10_000,
-    confidence: Annotated[float, typer.Option(help="RANSAC confidence.")] = 0.9999,
-    seed: Annotated[int, typer.Option(help="RANSAC seed (reproducible poses).")] = 0,
+        float | None,
+        typer.Option(help="RANSAC threshold in pixels, divided by the focal length [default: 12]."),
+    ] = None,
+    iterations: Annotated[
+        int | None, typer.Option(help="RANSAC iterations [default: 10000].")
+    ] = None,
+    confidence: Annotated[
+        float | None, typer.Option(help="RANSAC confidence, in (0, 1) [default: 0.9999].")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="RANSAC seed [default: 0].")] = None,
     units: Annotated[str, typer.Option(help="Units of the scene, for reports.")] = "scene units",
 ):
-    """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run."""
-    from .localize import PnPConfig
+    """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run.
 
-    if solver not in ("opencv", "pycolmap") or method not in ("ap3p", "p3p"):
-        raise DgclocError(f"unknown --solver {solver!r} / --method {method!r}")
-    pnp = PnPConfig(solver=solver, method=method, max_error_px=max_error_px,
-                    iterations=iterations, confidence=confidence, seed=seed)
+    With --dataset the PnP options default to the dataset protocol's and any given one
+    overrides it.
+    """
+    # The PnP options default to None: an option not given keeps the preset's value.
+    overrides = {"solver": solver, "method": method, "max_error_px": max_error_px,
+                 "iterations": iterations, "confidence": confidence, "seed": seed}
     options = _matcher_options(matcher, weights, merge, match_threshold, bf16)
+    if topk is not None:
+        from .options import COUNT, check_number
+
+        check_number("--topk", topk, COUNT)
     if dataset is not None:
-        _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk)
+        given = [name for name, value in (("--images", images), ("--sfm", sfm),
+                                          ("--queries", queries), ("--holdout", holdout),
+                                          ("--pairs", pairs_path), ("--gt", gt),
+                                          ("--matches", matches)) if value]
+        if given:
+            raise DgclocError(f"--dataset takes its inputs from the dataset; {given[0]} "
+                              "cannot be given with it")
+        _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk,
+                          overrides)
         return
+    pnp = _pnp("default", overrides)
     if workdir is None:
         raise DgclocError("give --workdir")
     if matches is not None:
+        given = [name for name, value in (("--images", images), ("--sfm", sfm),
+                                          ("--holdout", holdout), ("--pairs", pairs_path))
+                 if value]
+        if given:
+            raise DgclocError(f"{given[0]} is for the whole run; with --matches, give "
+                              "--queries, --features, --map (and --gt)")
         _localize_stage(workdir, matches, queries, pnp, gt, units,
-                        features or workdir / "features.h5", map_path or workdir / "map.h5")
+                        features or workdir / "features.h5", map_path or workdir / "map.h5",
+                        output)
         return
+    if output is not None:
+        raise DgclocError("--output is for stage mode (--matches); a whole run writes into "
+                          "--workdir")
     if images is None or sfm is None:
         raise DgclocError("a whole run needs --images and --sfm (or give --matches)")
     from .pipeline import RunConfig, run
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
-              RunConfig(matcher=matcher, topk=topk, pnp=pnp, units=units,
+              RunConfig(matcher=matcher, topk=topk or 10, pnp=pnp, units=units,
                         matcher_options=options),
               console=console)
     n_ok = sum(r.success for r in out.results)
-    console.print(f"localized {n_ok} / {len(out.results)} queries → {out.poses}")
+    console.print(f"localized {n_ok} of {_plural(len(out.results), 'query', 'queries')} "
+                  f"→ {out.poses}")
     console.print(f"report: {out.report}")
 
 
-def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk):
+def _pnp(preset: str, overrides: dict):
+    """A PnP preset with the options the user gave; a pixel threshold replaces the preset's
+    normalised one (the DGC-GNN protocol's)."""
+    from dataclasses import replace
+
+    from .localize import configure, confs
+
+    conf = confs[preset]
+    if overrides.get("max_error_px") is not None:
+        conf = replace(conf, max_error_normalized=None, max_error_px=overrides["max_error_px"])
+    return configure(conf, **overrides)
+
+
+def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk, overrides):
     """A benchmark scene (or all) with the dataset's protocol defaults."""
     from .datasets import DATASETS, PROTOCOLS, prepare_scene
-    from .localize import confs
     from .pipeline import RunConfig, run_scene, scene_from_dataset
 
     if dataset not in DATASETS:
@@ -296,41 +379,54 @@ def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, to
     scenes = DATASETS[dataset].evaluated_scenes if scene == "all" else [scene]
     protocol = PROTOCOLS.get((dataset, route))
     if protocol is None:
-        raise DgclocError(f"{dataset} has no {route!r} route")
+        raise DgclocError(f"{dataset} has no {route!r} route; routes: "
+                          f"{', '.join(DATASETS[dataset].routes)}")
+    _pnp(protocol.pnp, overrides)  # refuse bad options before any scene runs
     for name in scenes:
         base = workdir or Path("outputs") / dataset
         out = base if workdir is not None and len(scenes) == 1 else base / name
         inputs = prepare_scene(dataset, name, root, out, route)
         conf = RunConfig(matcher=matcher, matcher_options=options,
-                         topk=topk if topk != 10 else inputs.protocol.topk,
-                         pnp=confs[inputs.protocol.pnp], units=inputs.units)
+                         topk=topk if topk is not None else inputs.protocol.topk,
+                         pnp=_pnp(inputs.protocol.pnp, overrides), units=inputs.units)
         console.print(f"[bold]{dataset} / {name}[/] ({inputs.protocol.name}, route {route})")
         res = run_scene(scene_from_dataset(inputs), out, conf,
                         title=f"{dataset} {name} ({matcher}, {inputs.protocol.name})",
                         console=console)
         n_ok = sum(r.success for r in res.results)
-        console.print(f"localized {n_ok} / {len(res.results)} queries → {res.poses}")
+        console.print(f"localized {n_ok} of {_plural(len(res.results), 'query', 'queries')} "
+                      f"→ {res.poses}")
 
 
-def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map_path):
-    from .evaluation import evaluate_poses
+def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map_path, output):
+    """PnP on a matches file. The poses are named after it (``matches-dgcgnn.h5`` →
+    ``poses-dgcgnn.txt``, report in ``report-dgcgnn/``), so two matchers share a workdir."""
+    from .evaluation import check_gt_coverage, evaluate_poses
     from .io.text import read_poses, read_query_list
     from .pipeline import localize_all, write_pose_outputs
     from .report import print_report, write_report
-    from .scene_map import SceneMap
 
     if queries is None:
         raise DgclocError("give --queries with --matches")
     cams = read_query_list(queries)
-    smap = SceneMap.load(map_path)
-    results = localize_all(feature_path, smap, matches, cams, pnp)
-    poses, _ = write_pose_outputs(workdir, results, pnp, cams)
-    console.print(f"localized {sum(r.success for r in results)} / {len(results)} → {poses}")
+    gt_poses = None
     if gt is not None:
-        ev = evaluate_poses({r.name: r.cam_from_world for r in results}, read_poses(gt),
-                            list(cams))
-        write_report(ev, workdir, title="dgcloc localize", units=units)
+        gt_poses = read_poses(gt)
+        check_gt_coverage(cams, gt_poses, gt)
+    tag = Path(matches).stem.removeprefix("matches-") or "matches"
+    poses_path = output or workdir / f"poses-{tag}.txt"
+    results, inputs = localize_all(feature_path, map_path, matches, cams, pnp)
+    poses, log = write_pose_outputs(poses_path, results, pnp, cams, inputs)
+    n_ok = sum(r.success for r in results)
+    console.print(f"localized {n_ok} of {_plural(len(results), 'query', 'queries')} → {poses} "
+                  f"(log {log})")
+    if gt_poses is not None:
+        ev = evaluate_poses({r.name: r.cam_from_world for r in results}, gt_poses, list(cams),
+                            gt_path=gt)
+        folder = poses.parent / f"report-{poses.stem.removeprefix('poses-')}"
+        paths = write_report(ev, folder, title="dgcloc localize", units=units)
         print_report(ev, title="dgcloc localize", units=units, console=console)
+        console.print(f"report: {paths['md']}")
 
 
 @app.command()
@@ -364,8 +460,10 @@ def report(
 ):
     """Errors under both protocols (hloc and GoMatch/DGC-GNN), recall, tables and plots."""
     if run:
+        from .options import NON_NEGATIVE_INT, check_number
         from .scenes_report import write_scenes_report
 
+        check_number("--pictures", pictures, NON_NEGATIVE_INT)
         runs = {}
         for item in run:
             name, sep, path = item.partition("=")
@@ -392,9 +490,16 @@ def report(
             raise DgclocError(f"thresholds must look like 0.25,2; got {threshold}") from None
     timings = None
     if log is not None:
-        records = json.loads(Path(log).read_text())["queries"]
-        timings = {"localize": sum(r["time_s"] for r in records)}
-    ev = evaluate_poses(read_poses(poses), read_poses(gt), _names(queries), thresholds)
+        from .provenance import file_digest
+        from .report import localize_time, read_pose_log
+
+        pose_log = read_pose_log(log)
+        if pose_log.get("poses_sha256") != file_digest(poses):
+            raise DgclocError(f"this log belongs to other poses than {poses} (give the log "
+                              "written beside them)", log)
+        timings = {"localize": localize_time(pose_log)}
+    ev = evaluate_poses(read_poses(poses), read_poses(gt), _names(queries), thresholds,
+                        gt_path=gt)
     paths = write_report(ev, output, title=title, units=units, timings=timings)
     print_report(ev, title=title, units=units, console=console, timings=timings)
     console.print(f"report: {paths['md']}")
@@ -413,7 +518,9 @@ def demo(
 ):
     """Run everything on the bundled Sacré-Cœur photos, leave-one-out, and report."""
     from . import demo as demo_module
+    from .options import COUNT, check_number
 
+    check_number("--topk", topk, COUNT)
     options = {"dgcgnn": {"weights": weights}} if weights is not None else None
     if weights is not None and not matcher:
         matcher = ["sift-nn", "dgcgnn"]
@@ -435,8 +542,12 @@ def data_check(
     route: Annotated[str, typer.Option(help="Route whose required files must be there.")] = "sfm",
 ):
     """List, per scene, the required files that are present or missing, and their sources."""
+    from .datasets import DATASETS
     from .datasets.check import check_dataset, format_check, missing
 
+    if dataset in DATASETS and route not in DATASETS[dataset].routes:
+        raise DgclocError(f"{dataset} has no {route!r} route; routes: "
+                          f"{', '.join(DATASETS[dataset].routes)}")
     statuses = check_dataset(dataset, root, scene)
     console.print(format_check(statuses), highlight=False, markup=False, soft_wrap=True)
     absent = missing(statuses, route)
@@ -468,8 +579,8 @@ def data_triangulate(
     if dataset != "7scenes":
         raise DgclocError(f"data triangulate supports 7scenes only, not {dataset!r} "
                           "(Cambridge ships its models)")
-    with console.status(f"triangulating {scene} (COLMAP SIFT, fixed poses)"):
-        out = sevenscenes.triangulate_scene(root, scene, output)
+    console.print(f"triangulating {scene} (COLMAP SIFT, fixed poses)")
+    out = sevenscenes.triangulate_scene(root, scene, output, progress=True)
     console.print((out / sevenscenes.TRIANGULATED_NOTE).read_text().strip(), highlight=False)
     console.print(f"model → {out}")
 
@@ -494,11 +605,22 @@ def train_data(
     ] = None,
     db_per_query: Annotated[int, typer.Option(help="Database images per query.")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Start the cache afresh.")] = False,
+    trust_pickle: Annotated[
+        bool,
+        typer.Option(help="sfm: allow MegaDepth's scene_info npz, which holds pickled Python "
+                          "objects that can run code when loaded; only for files from a source "
+                          "you trust (D2-Net's preprocessing)."),
+    ] = False,
 ):
     """Build training samples (query keypoints vs. db 3D points with GT) into an h5 cache."""
+    from .options import COUNT, check_number
     from .training.cache import main as cache_main
 
-    path = cache_main(kind, output, n, seed, overwrite, images=images or (), sfm=sfm or (),
+    if n is not None:
+        check_number("-n", n, COUNT)
+    check_number("--db-per-query", db_per_query, COUNT)
+    path = cache_main(kind, output, n, seed, overwrite, trust_pickle=trust_pickle,
+                      images=images or (), sfm=sfm or (),
                       megadepth=megadepth, scenes=scene or (), rgbd=rgbd or (),
                       rgbd_format=rgbd_format, pairs=pairs, textures=textures or (),
                       db_per_query=db_per_query)
@@ -514,9 +636,12 @@ def train(
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config).")] = None,
 ):
     """Train the DGC-GNN matcher (spec §3); also under `torchrun --nproc_per_node K`."""
+    from .options import COUNT, check_number
     from .training.trainer import TrainConfig
     from .training.trainer import main as train_main
 
+    if max_steps is not None:
+        check_number("--max-steps", max_steps, COUNT)
     cfg = TrainConfig.from_file(config, output=str(output) if output else None,
                                 max_steps=max_steps, seed=seed)
     summary = train_main(cfg, resume)
@@ -546,8 +671,10 @@ def evaluate_matching(
 
     from . import evaluate_matching as em
     from .model import DGCGNN, load_matcher
+    from .options import COUNT, check_number
     from .training.cache import read_samples
 
+    check_number("--k", topk, COUNT)
     data = [s for path in samples for s in read_samples(path)]
     fns: dict[str, em.MatchFn] = {}
     if oracle:
@@ -561,8 +688,6 @@ def evaluate_matching(
         raise DgclocError("nothing to evaluate: give --weights, --untrained or --oracle")
     if not data:
         raise DgclocError("the sample caches hold no samples", samples[0])
-    if topk < 1:
-        raise DgclocError(f"--k must be at least 1, got {topk}")
     groups = em.query_groups([s.name for s in data], topk)
     if topk > 1 and max(len(g) for g in groups) < 2:
         raise DgclocError(f"--k {topk}: every query has a single db image in these caches "
@@ -615,7 +740,12 @@ def bench(
 ):
     """Time each DGC-GNN stage at N = M points, float32 and bfloat16, with peak memory."""
     from .model import bench as bench_module
+    from .options import COUNT, check_number
 
+    check_number("--runs", runs, COUNT)
+    check_number("--threads", threads, COUNT)
+    for size in sizes or ():
+        check_number("--sizes", size, COUNT)
     bench_module.main(output, sizes=tuple(sizes or (256, 512, 1024)), runs=runs, threads=threads)
 
 
@@ -628,20 +758,69 @@ def list_matchers():
         console.print(name)
 
 
+class Interrupted(BaseException):
+    """Ctrl-C, raised instead of KeyboardInterrupt, which typer turns into a silent exit."""
+
+
+def _interrupt(signum, frame) -> None:
+    raise Interrupted
+
+
+class _WarningHandler(logging.Handler):
+    """dgcloc's warnings as ``warning: …`` lines on stderr."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        Console(stderr=True).print(f"[yellow]warning:[/] {escape(record.getMessage())}",
+                                   highlight=False, soft_wrap=True, markup=True)
+
+
+def _help_command() -> str:
+    """``dgcloc [group] [command] --help`` for the command line being run."""
+    words = ["dgcloc"]
+    known = {c.name or c.callback.__name__.rstrip("_") for c in app.registered_commands}
+    groups = {g.name: g.typer_instance for g in app.registered_groups}
+    args = sys.argv[1:]
+    if args and args[0] in groups:
+        sub = {c.name or c.callback.__name__ for c in groups[args[0]].registered_commands}
+        words += [args[0]] + ([args[1]] if len(args) > 1 and args[1] in sub else [])
+    elif args and args[0] in known:
+        words.append(args[0])
+    return " ".join([*words, "--help"])
+
+
 def main() -> None:
-    """Console entry point: user errors become one line on stderr and exit code 1."""
+    """Console entry point: user errors become one line on stderr and exit code 1; Ctrl-C is
+    one line and exit code 130 (every output is written atomically, so nothing is half done)."""
+    from .log import logger
+
+    logger.addHandler(_WarningHandler())
+    logger.propagate = False
+    signal.signal(signal.SIGINT, _interrupt)
     try:
-        app()
+        code = app(standalone_mode=False)  # a command's typer.Exit comes back as its code
+        if isinstance(code, int) and code:
+            sys.exit(code)
+    except typer.TyperException as err:  # a usage error: unknown option, unparsable value
+        message = err.format_message() if hasattr(err, "format_message") else str(err)
+        if message:  # (no message: the help was shown because no arguments were given)
+            Console(stderr=True).print(
+                f"[bold red]error:[/] {escape(message)} (see `{_help_command()}`)",
+                highlight=False, soft_wrap=True)
+        sys.exit(getattr(err, "exit_code", 2))
+    except (Interrupted, KeyboardInterrupt):
+        Console(stderr=True).print("interrupted: finished outputs are kept, the unfinished "
+                                   "one was not written", highlight=False, soft_wrap=True)
+        sys.exit(130)
     except DgclocError as err:
-        Console(stderr=True).print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+        Console(stderr=True).print(f"[bold red]error:[/] {escape(str(err))}", highlight=False,
+                                   soft_wrap=True,
+                                   markup=True)
         sys.exit(1)
     except OSError as err:
         where = f"{err.filename}: " if err.filename else ""
         Console(stderr=True).print(f"[bold red]error:[/] {where}{err.strerror or err}",
                                    highlight=False, soft_wrap=True)
         sys.exit(1)
-    except KeyboardInterrupt:
-        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -21,13 +21,15 @@ from . import matchers, scene_map
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import camera_center
 from .io.atomic import atomic_path, write_text_atomic
-from .io.features import open_h5, read_features, read_features_many
+from .io.features import features_provenance, open_h5, read_features, read_features_many
 from .io.matches import write_query_matches
 from .io.text import write_pairs
 from .localize import PnPConfig, estimate_pose
 from .match import match_query, points_by_id, query_view
+from .match import provenance as match_provenance
 from .pairs import retrieval_pairs
 from .pipeline import RunConfig, holdout_queries, run_facts, write_pose_outputs
+from .provenance import Provenance, write_h5
 from .report import comparison_table, print_report, write_report
 from .sfm import reconstruct
 
@@ -76,6 +78,9 @@ def main(
     t = time.perf_counter()
     console.print("[bold]3/5[/] descriptor-free map")
     full_map = scene_map.build_map(scene_map.read_model(model_dir), feature_path, progress=False)
+    features_prov = features_provenance(feature_path)
+    full_map.provenance = Provenance.create(
+        "map", scene_map.map_settings(model_dir), {"features": features_prov.fingerprint})
     full_map.save(workdir / "map.h5")
     names = full_map.image_names
     cameras, gt = holdout_queries(model_dir, names)
@@ -102,12 +107,17 @@ def main(
         t_match = t_loc = 0.0
         results = []
         matches_path = sub / f"matches-{matcher_name}.h5"
+        lists = {name: retrieval[name][:topk] for name in names}
+        # Each query is matched against the map without it (leave-one-out).
+        base = match_provenance(features_prov, full_map, lists, matcher, topk, cameras)
+        prov = Provenance.create("match", {**base.settings, "leave_one_out": True}, base.inputs)
         with atomic_path(matches_path) as tmp, open_h5(tmp, "w") as fd:
+            write_h5(fd, prov)
             for name in track(names, description=f"5/5 {matcher_name}", disable=not progress):
                 t = time.perf_counter()
                 loo_map = full_map.without_images([name])
                 q = query_view(name, feats[name], cameras[name])
-                m = match_query(matcher, q, loo_map, retrieval[name][:topk], feats)
+                m = match_query(matcher, q, loo_map, lists[name], feats)
                 write_query_matches(fd, name, m)
                 t_match += time.perf_counter() - t
                 t = time.perf_counter()
@@ -117,7 +127,10 @@ def main(
                     cameras[name], pnp,
                 ))
                 t_loc += time.perf_counter() - t
-        poses_path, _ = write_pose_outputs(sub, results, pnp, cameras)
+        poses_path, _ = write_pose_outputs(
+            sub / "poses.txt", results, pnp, cameras,
+            {"features": features_prov.fingerprint, "map": full_map.provenance.fingerprint,
+             "matches": prov.fingerprint})
         stage_times = {**timings, "match": t_match, "localize": t_loc}
         evaluation = evaluate_poses(
             {r.name: r.cam_from_world for r in results}, gt, names, DEFAULT_THRESHOLDS

@@ -13,7 +13,7 @@ OpenCV's default first octave.
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -22,19 +22,31 @@ from rich.progress import track
 
 from .errors import DgclocError
 from .io.atomic import atomic_path
-from .io.features import Features, list_h5_names, open_h5, write_features
+from .io.features import (
+    Features,
+    features_provenance,
+    list_h5_names,
+    open_h5,
+    write_features,
+)
+from .io.text import check_image_name
+from .options import COUNT, POSITIVE, bounded, check_fields
+from .provenance import Provenance, describe_change, write_h5
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 
 
 @dataclass(frozen=True)
 class ExtractConfig:
-    max_keypoints: int = 1024
+    max_keypoints: int = bounded(1024, COUNT)
     keep_descriptors: bool = True
     # OpenCV defaults; contrast 0.04 / edge 10 / sigma 1.6 as in Lowe's paper.
-    contrast_threshold: float = 0.04
-    edge_threshold: float = 10.0
-    sigma: float = 1.6
+    contrast_threshold: float = bounded(0.04, POSITIVE)
+    edge_threshold: float = bounded(10.0, POSITIVE)
+    sigma: float = bounded(1.6, POSITIVE)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 confs: dict[str, ExtractConfig] = {
@@ -43,12 +55,45 @@ confs: dict[str, ExtractConfig] = {
 }
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _truncation(data: bytes) -> str | None:
+    """Why a JPEG or PNG file looks cut short, from its bytes alone.
+
+    OpenCV may decode a truncated JPEG without error (grey rows at the bottom). Byte
+    stuffing keeps the markers FF D9 (end of image) and FF DA (start of scan) out of
+    entropy-coded data, so a complete JPEG has an end marker after its last scan, even with
+    bytes appended. A PNG is complete once the chain of chunks reaches IEND.
+    """
+    if data.startswith(b"\xff\xd8"):
+        last_scan = data.rfind(b"\xff\xda")
+        if last_scan < 0 or data.find(b"\xff\xd9", last_scan + 2) < 0:
+            return "the file ends before the end of its JPEG data"
+    elif data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR":
+        offset = len(_PNG_SIGNATURE)
+        while offset + 8 <= len(data):
+            if data[offset + 4 : offset + 8] == b"IEND":
+                return None
+            offset += 12 + int.from_bytes(data[offset : offset + 4], "big")
+        return "the file ends before the end of its PNG data"
+    return None
+
+
 def read_image_rgb(path: Path) -> np.ndarray:
     """Read an image as RGB uint8, or raise a one-line error naming the file."""
     path = Path(path)
-    if not path.is_file():
-        raise DgclocError("image not found", path)
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        if not path.is_file():
+            raise DgclocError("image not found", path)
+        data = path.read_bytes()
+    except OSError as err:
+        raise DgclocError(f"cannot read image: {err.strerror or err}", path) from None
+    # Checked before decoding, which would print the decoder's own warnings to stderr.
+    problem = _truncation(data)
+    if problem is not None:
+        raise DgclocError(f"truncated image: {problem}", path)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if image is None or image.size == 0:
         raise DgclocError("cannot read image (empty, truncated or not an image)", path)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
@@ -122,6 +167,12 @@ def list_images(image_dir: Path) -> list[str]:
     )
 
 
+def provenance(image_dir: Path, conf: ExtractConfig) -> Provenance:
+    """What a features file is made from: the extraction settings and the image root."""
+    return Provenance.create(
+        "extract", {"config": asdict(conf), "image_root": Path(image_dir).resolve().as_posix()})
+
+
 def main(
     image_dir: Path,
     feature_path: Path,
@@ -132,22 +183,42 @@ def main(
 ) -> Path:
     """Extract features of ``names`` (default: every image under ``image_dir``).
 
-    Images already in ``feature_path`` are skipped unless ``overwrite``. The file is
-    updated through a temporary copy, so an error mid-way leaves the old file intact.
+    Images already in ``feature_path`` are skipped unless ``overwrite``. A file extracted
+    with other settings (or from another image root) is refused, and with ``overwrite``
+    replaced by a fresh one, so features of two configurations never share a file. The
+    file is updated through a temporary copy, so an error mid-way leaves the old file intact.
     """
     conf = confs[conf] if isinstance(conf, str) else conf
     image_dir, feature_path = Path(image_dir), Path(feature_path)
-    names = list_images(image_dir) if names is None else list(names)
+    names = list_images(image_dir) if names is None else [check_image_name(n) for n in names]
     if not names:
         raise DgclocError("no images found", image_dir)
-    done = set() if overwrite else set(list_h5_names(feature_path))
+    prov = provenance(image_dir, conf)
+    keep_existing = feature_path.exists()
+    if keep_existing:
+        try:
+            existing = features_provenance(feature_path)
+            change = describe_change(existing.settings, prov.settings)
+        except DgclocError as err:
+            if not overwrite:
+                raise DgclocError(f"{err}; give --overwrite to re-extract it") from None
+            change = "unknown settings"
+        if change:
+            if not overwrite:
+                raise DgclocError(
+                    f"already holds features extracted with other settings ({change}): give "
+                    "--overwrite to re-extract every image, or another output file",
+                    feature_path)
+            keep_existing = False
+    done = set(list_h5_names(feature_path)) if keep_existing and not overwrite else set()
     todo = [n for n in names if n not in done]
     if not todo:
         return feature_path
     with atomic_path(feature_path) as tmp:
-        if feature_path.exists():
+        if keep_existing:
             shutil.copyfile(feature_path, tmp)
-        with open_h5(tmp, "a") as fd:
+        with open_h5(tmp, "a" if keep_existing else "w") as fd:
+            write_h5(fd, prov)
             for name in track(todo, description="extract", disable=not progress):
                 write_features(fd, name, extract_image(image_dir / name, conf))
     return feature_path

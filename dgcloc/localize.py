@@ -19,22 +19,44 @@ import pycolmap
 
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d
+from .options import (
+    COUNT,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    PROBABILITY_OPEN,
+    Bounds,
+    bounded,
+    check_fields,
+)
 
 MIN_MATCHES = 4
+
+
+SOLVERS = ("opencv", "pycolmap")
+METHODS = ("ap3p", "p3p")
 
 
 @dataclass(frozen=True)
 class PnPConfig:
     solver: Literal["opencv", "pycolmap"] = "opencv"
     method: Literal["ap3p", "p3p"] = "ap3p"
-    max_error_px: float | None = 12.0
+    max_error_px: float | None = bounded(12.0, POSITIVE)
     # Threshold on the z=1 plane; used instead of max_error_px when set (DGC-GNN: 0.001).
-    max_error_normalized: float | None = None
-    iterations: int = 10_000
-    confidence: float = 0.9999
+    max_error_normalized: float | None = bounded(None, POSITIVE)
+    iterations: int = bounded(10_000, COUNT)
+    confidence: float = bounded(0.9999, PROBABILITY_OPEN)
     refine: bool = True
-    seed: int = 0
-    min_inliers: int = MIN_MATCHES
+    seed: int = bounded(0, NON_NEGATIVE_INT)
+    min_inliers: int = bounded(MIN_MATCHES, Bounds(low=MIN_MATCHES, integer=True))
+
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise DgclocError(f"--solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if self.method not in METHODS:
+            raise DgclocError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.max_error_px is None and self.max_error_normalized is None:
+            raise DgclocError("give a RANSAC threshold (--max-error-px)")
+        check_fields(self)
 
     def threshold_normalized(self, camera: Camera) -> float:
         if self.max_error_normalized is not None:

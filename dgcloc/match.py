@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +12,19 @@ from . import matchers
 from .errors import DgclocError
 from .geometry import Camera
 from .io.atomic import atomic_path
-from .io.features import Features, open_h5, read_features, read_features_many
+from .io.features import (
+    Features,
+    check_image_size,
+    features_provenance,
+    open_h5,
+    read_features,
+    read_features_many,
+)
 from .io.matches import QueryMatches, write_query_matches
-from .matchers.base import DatabaseView, Matcher, QueryView
+from .log import logger
+from .matchers.base import DatabaseView, Matcher, QueryView, describe_matcher
+from .options import COUNT, check_number
+from .provenance import Provenance, fingerprint, require_input, write_h5
 from .scene_map import SceneMap
 
 
@@ -74,6 +84,64 @@ def match_query(
     )
 
 
+def topk_lists(
+    retrieval: Mapping[str, Sequence[str]],
+    queries: Iterable[str],
+    scene_map: SceneMap,
+    topk: int,
+    source: str = "the pairs",
+) -> dict[str, list[str]]:
+    """Each query's first ``topk`` distinct retrieved db images that the map holds.
+
+    Pair entries naming images outside the map are skipped with one warning (a pair file of
+    another scene, or images held out of the map); a query without pairs is an error.
+    """
+    check_number("--topk", topk, COUNT)
+    known = set(scene_map.image_names)
+    lists, unknown = {}, []
+    for q in queries:
+        if q not in retrieval:
+            raise DgclocError(f"query {q!r} has no retrieval pairs in {source}")
+        ranked = list(dict.fromkeys(retrieval[q]))
+        unknown += [d for d in ranked if d not in known]
+        lists[q] = [d for d in ranked if d in known][:topk]
+    if unknown:
+        n = len(set(unknown))
+        logger.warning(f"{source} name{'s' if n > 1 else ''} {n} db image"
+                       f"{'s' if n > 1 else ''} that the map does not hold (e.g. "
+                       f"{unknown[0]!r}); skipped")
+    return lists
+
+
+def provenance(
+    features: Provenance,
+    scene_map: SceneMap,
+    lists: Mapping[str, Sequence[str]],
+    matcher: Matcher,
+    topk: int,
+    queries: Mapping[str, Camera],
+) -> Provenance:
+    """What a matches file is made from: features, map, pairs, matcher and query cameras."""
+    return Provenance.create(
+        "match",
+        {"pairs": fingerprint(pairs={q: list(d) for q, d in lists.items()}),
+         "matcher": describe_matcher(matcher), "topk": topk,
+         "queries": {n: [c.model, c.width, c.height, *c.params] for n, c in queries.items()}},
+        {"features": features.fingerprint, "map": scene_map.provenance.fingerprint},
+    )
+
+
+def load_inputs(feature_path: Path, map_path: Path | SceneMap) -> tuple[Provenance, SceneMap]:
+    """The features file's provenance and the map, refused unless made from that file."""
+    scene_map = map_path if isinstance(map_path, SceneMap) else SceneMap.load(map_path)
+    if scene_map.provenance is None:
+        raise DgclocError("the map has no provenance record (build it with `dgcloc map`)")
+    features = features_provenance(feature_path)
+    where = map_path if not isinstance(map_path, SceneMap) else Path("map.h5")
+    require_input(scene_map.provenance, where, "features", features, Path(feature_path))
+    return features, scene_map
+
+
 def main(
     feature_path: Path,
     map_path: Path | SceneMap,
@@ -83,28 +151,26 @@ def main(
     matcher: Matcher | str = "sift-nn",
     topk: int = 10,
     progress: bool = True,
+    pairs_source: str = "the pairs",
 ) -> Path:
     """Match every query in ``queries`` against its top-``topk`` retrieved db images."""
     matcher = matchers.create(matcher) if isinstance(matcher, str) else matcher
-    scene_map = map_path if isinstance(map_path, SceneMap) else SceneMap.load(map_path)
-    known = set(scene_map.image_names)
-    topk_lists = {}
-    for q in queries:
-        if q not in retrieval:
-            raise DgclocError(f"query {q!r} has no retrieval pairs")
-        topk_lists[q] = [d for d in retrieval[q] if d in known][:topk]
-    db_needed = sorted({d for dbs in topk_lists.values() for d in dbs})
+    features_prov, scene_map = load_inputs(feature_path, map_path)
+    lists = topk_lists(retrieval, queries, scene_map, topk, pairs_source)
+    db_needed = sorted({d for dbs in lists.values() for d in dbs})
     db_features = (
         read_features_many(feature_path, db_needed) if matcher.needs_descriptors else None
     )
     with atomic_path(matches_path) as tmp, open_h5(tmp, "w") as fd:
+        write_h5(fd, provenance(features_prov, scene_map, lists, matcher, topk, queries))
         for name in track(list(queries), description="match", disable=not progress):
             features = read_features(feature_path, name)
+            check_image_size(name, queries[name], features, feature_path)
             if matcher.needs_descriptors and features.descriptors is None:
                 raise DgclocError(f"query {name!r} has no descriptors", feature_path)
             q = query_view(name, features, queries[name])
             write_query_matches(
-                fd, name, match_query(matcher, q, scene_map, topk_lists[name], db_features)
+                fd, name, match_query(matcher, q, scene_map, lists[name], db_features)
             )
     return matches_path
 

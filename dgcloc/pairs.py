@@ -14,11 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rich.progress import track
 from scipy.cluster.vq import kmeans2
 
 from .errors import DgclocError
 from .io.features import read_features_many
 from .io.text import write_pairs
+from .options import COUNT, check_number
 from .scene_map import SceneMap
 
 
@@ -77,8 +79,10 @@ def retrieval_pairs(
     db_names: Sequence[str],
     topk: int,
     conf: RetrievalConfig = RetrievalConfig(),
+    progress: bool = False,
 ) -> dict[str, list[str]]:
     """Top-k database images per query by VLAD cosine similarity (self-pairs excluded)."""
+    check_number("--topk", topk, COUNT)
     if not db_names:
         raise DgclocError("retrieval needs at least one database image")
     db_desc = _descriptors(feature_path, db_names)
@@ -91,9 +95,10 @@ def retrieval_pairs(
     vocabulary, _ = kmeans2(
         train.astype(np.float64), num_words, iter=conf.kmeans_iterations, minit="++", seed=rng
     )
-    db_vlad = np.stack([vlad(db_desc[n], vocabulary) for n in db_names])
+    db_vlad = np.stack([vlad(db_desc[n], vocabulary) for n in track(
+        db_names, description="retrieval: db images", disable=not progress)])
     pairs = {}
-    for q in query_names:
+    for q in track(query_names, description="retrieval: queries", disable=not progress):
         sim = db_vlad @ vlad(q_desc[q], vocabulary)
         sim[[i for i, n in enumerate(db_names) if n == q]] = -np.inf
         order = np.argsort(-sim, kind="stable")[: min(topk, len(db_names))]
@@ -103,6 +108,7 @@ def retrieval_pairs(
 
 def covisibility_pairs(scene_map: SceneMap, topk: int) -> dict[str, list[str]]:
     """For each database image, the ``topk`` images sharing most 3D points (at least one)."""
+    check_number("--topk", topk, COUNT)
     covis = scene_map.covisibility()
     pairs = {}
     for i, name in enumerate(scene_map.image_names):

@@ -22,10 +22,12 @@ from scipy.spatial import cKDTree
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d
 from .io.atomic import atomic_path
-from .io.features import open_h5, read_features
+from .io.features import features_provenance, open_h5, read_features
+from .options import POSITIVE, check_number
+from .provenance import Provenance, file_digest, read_h5, write_h5
 
 MAP_FORMAT = "dgcloc-map"
-MAP_VERSION = 2
+MAP_VERSION = 3
 SIFT_DESCRIPTOR_BYTES = 128
 
 
@@ -55,6 +57,7 @@ class SceneMap:
     obs_point: np.ndarray  # (O,) int64 index into points
     obs_align_error: np.ndarray  # (O,) float32 px between keypoint and projected point
     n_model_observations: int  # 2D observations in the source model (for the DB-map cost)
+    provenance: Provenance | None = None  # what a saved map was built from (saved maps have one)
 
     @property
     def num_points(self) -> int:
@@ -125,7 +128,7 @@ class SceneMap:
             obs_point=new_pt_index[self.obs_point[obs_sel]],
             obs_align_error=self.obs_align_error[obs_sel],
             n_model_observations=int(entry_sel.sum()),
-        )
+        )  # no provenance: this map is not the one that was saved
 
     def info(self, path: Path | None = None) -> dict[str, float]:
         """Counts and storage; a descriptor-based map would add 128 B per SIFT observation."""
@@ -148,7 +151,11 @@ class SceneMap:
         return stats
 
     def save(self, path: Path) -> None:
+        """Write the map with its provenance (which every saved map must have)."""
+        if self.provenance is None:
+            raise ValueError("a map is saved with its provenance (set SceneMap.provenance)")
         with atomic_path(path) as tmp, h5py.File(tmp, "w") as fd:
+            write_h5(fd, self.provenance)
             fd.attrs["format"] = MAP_FORMAT
             fd.attrs["version"] = MAP_VERSION
             fd.attrs["n_model_observations"] = self.n_model_observations
@@ -182,6 +189,7 @@ class SceneMap:
                 raise DgclocError(
                     f"map format version {fd.attrs.get('version')}, this dgcloc reads "
                     f"{MAP_VERSION}: rebuild it with `dgcloc map`", path)
+            provenance = read_h5(fd, path, "map")
             try:
                 pts, img = fd["points3D"], fd["images"]
                 cameras = []
@@ -203,6 +211,7 @@ class SceneMap:
                     obs_point=img["obs_point"][()],
                     obs_align_error=img["obs_align_error"][()],
                     n_model_observations=int(fd.attrs["n_model_observations"]),
+                    provenance=provenance,
                 )
             except (KeyError, ValueError) as err:
                 raise DgclocError(f"corrupt map file ({err})", path) from None
@@ -336,6 +345,21 @@ def build_map(
     return scene_map
 
 
+def model_digest(model_dir: Path) -> str:
+    """Content digest of a COLMAP model's files (cameras, images, points3D; binary or text)."""
+    model_dir = Path(model_dir)
+    files = [model_dir / f"{stem}.{ext}" for stem in ("cameras", "images", "points3D")
+             for ext in ("bin", "txt") if (model_dir / f"{stem}.{ext}").is_file()]
+    return file_digest(*files)
+
+
+def map_settings(model_dir: Path, exclude: Iterable[str] = (),
+                 max_align_px: float | None = None) -> dict:
+    """What a map built from a COLMAP model depends on, besides its features file."""
+    return {"model": model_digest(model_dir), "holdout": sorted(set(exclude)),
+            "max_align_px": max_align_px, "map_version": MAP_VERSION}
+
+
 def main(
     model_dir: Path,
     feature_path: Path,
@@ -344,6 +368,23 @@ def main(
     progress: bool = True,
     max_align_px: float | None = None,
 ) -> SceneMap:
-    scene_map = build_map(read_model(model_dir), feature_path, exclude, progress, max_align_px)
+    """Build and save the map of a COLMAP model; ``exclude`` = held-out images."""
+    exclude = sorted(set(exclude))
+    if max_align_px is not None:
+        check_number("--max-align-px", max_align_px, POSITIVE)
+    rec = read_model(model_dir)
+    features = features_provenance(feature_path)
+    scene_map = build_map(rec, feature_path, exclude, progress, max_align_px)
+    check_not_empty(scene_map, model_dir, exclude)
+    scene_map.provenance = Provenance.create(
+        "map", map_settings(model_dir, exclude, max_align_px), {"features": features.fingerprint})
     scene_map.save(map_path)
     return scene_map
+
+
+def check_not_empty(scene_map: SceneMap, model_dir: Path, exclude: Iterable[str]) -> None:
+    """A map without points would localize nothing: refuse it instead of saving it."""
+    if scene_map.num_points == 0 or len(scene_map.obs_point) == 0:
+        held = f" after holding out {len(list(exclude))} image(s)" if exclude else ""
+        raise DgclocError(f"the map would have no 3D points tied to keypoints{held}; "
+                          "nothing was written", model_dir)

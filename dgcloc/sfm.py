@@ -17,6 +17,8 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import pycolmap
+from rich.console import Console
+from rich.progress import track
 
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d
@@ -35,18 +37,29 @@ def quiet_colmap() -> Iterator[None]:
 
 def _features_and_matches(
     database: Path, image_dir: Path, names: Sequence[str] | None, mode: pycolmap.CameraMode,
-    num_threads: int, max_image_size: int = 1600,
+    num_threads: int, max_image_size: int = 1600, progress: bool = False,
 ) -> None:
+    """COLMAP SIFT and exhaustive matching; with ``progress``, extraction runs in chunks of
+    images under a progress bar (the same features: each image is extracted on its own)."""
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = num_threads
     extraction.max_image_size = max_image_size
-    pycolmap.extract_features(
-        database, image_dir, image_names=list(names or []), camera_mode=mode,
-        extraction_options=extraction,
-    )
+    chunks = [list(names or [])]
+    if progress and names:
+        chunks = [list(names[i:i + 16]) for i in range(0, len(names), 16)]
+    for chunk in track(chunks, description="COLMAP SIFT", disable=not progress):
+        pycolmap.extract_features(
+            database, image_dir, image_names=chunk, camera_mode=mode,
+            extraction_options=extraction,
+        )
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = num_threads
-    pycolmap.match_exhaustive(database, matching_options=matching)
+    with _status("COLMAP exhaustive matching", progress):
+        pycolmap.match_exhaustive(database, matching_options=matching)
+
+
+def _status(message: str, show: bool):
+    return Console().status(message) if show else contextlib.nullcontext()
 
 
 def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: int = 1) -> Path:
@@ -85,6 +98,7 @@ def triangulate(
     poses: Mapping[str, Rigid3d],
     output_dir: Path,
     num_threads: int = 1,
+    progress: bool = False,
 ) -> pycolmap.Reconstruction:
     """Triangulate a COLMAP model of the images ``cameras`` names from their known
     ``cam_from_world`` poses, written to ``output_dir`` (cameras/images/points3D.bin).
@@ -109,7 +123,7 @@ def triangulate(
     size = max(max(c.width, c.height) for c in cameras.values())
     with quiet_colmap():
         _features_and_matches(database_path, image_dir, names, pycolmap.CameraMode.PER_IMAGE,
-                              num_threads, max_image_size=size)
+                              num_threads, max_image_size=size, progress=progress)
         reconstruction = pycolmap.Reconstruction()
         database = pycolmap.Database.open(database_path)
         try:
@@ -128,9 +142,10 @@ def triangulate(
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = num_threads
         output_dir.mkdir(parents=True, exist_ok=True)
-        model = pycolmap.triangulate_points(
-            reconstruction, database_path, image_dir, output_dir, options=options
-        )
+        with _status("COLMAP triangulation (poses fixed)", progress):
+            model = pycolmap.triangulate_points(
+                reconstruction, database_path, image_dir, output_dir, options=options
+            )
     shutil.rmtree(scratch, ignore_errors=True)
     if model.num_points3D() == 0:
         raise DgclocError("triangulation produced no 3D points (too few feature matches)",

@@ -2,10 +2,13 @@
 
 import numpy as np
 
-from dgcloc import scene_map
+from dgcloc import provenance, scene_map
 from dgcloc.geometry import Camera
-from dgcloc.io.features import Features
+from dgcloc.io.features import Features, open_h5, write_features
 from dgcloc.scene_map import SceneMap
+
+# The provenance of hand-built features files: not from an image folder.
+TOY_FEATURES = provenance.Provenance.create("extract", {"toy": True})
 
 
 def make_features(rng, n=50, descriptors=True):
@@ -18,8 +21,20 @@ def make_features(rng, n=50, descriptors=True):
     )
 
 
-def toy_map() -> SceneMap:
-    """3 images, 4 points. Tracks: p0 {0,1,2}, p1 {0,1}, p2 {1,2}, p3 {0,2}."""
+def write_features_file(path, features_by_name, prov=TOY_FEATURES):
+    """A features.h5 of hand-made features, with a provenance record as extract writes one."""
+    with open_h5(path, "w") as fd:
+        provenance.write_h5(fd, prov)
+        for name, features in features_by_name.items():
+            write_features(fd, name, features)
+    return path
+
+
+def toy_map(features=TOY_FEATURES) -> SceneMap:
+    """3 images, 4 points. Tracks: p0 {0,1,2}, p1 {0,1}, p2 {1,2}, p3 {0,2}.
+
+    Its provenance says it was built from ``features`` (the hand-built features by default).
+    """
     tracks = [[0, 1, 2], [0, 1], [1, 2], [0, 2]]
     obs = {0: [(5, 0), (6, 1), (7, 3)], 1: [(1, 0), (2, 1), (3, 2)], 2: [(0, 0), (4, 2), (9, 3)]}
     cam = Camera("PINHOLE", 100, 100, (50, 50, 50, 50))
@@ -38,4 +53,6 @@ def toy_map() -> SceneMap:
         obs_point=np.array([p for i in range(3) for _, p in obs[i]]),
         obs_align_error=np.arange(9, dtype=np.float32),
         n_model_observations=9,
+        provenance=provenance.Provenance.create("map", {"toy": True},
+                                                {"features": features.fingerprint}),
     )

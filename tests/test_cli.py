@@ -8,9 +8,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-from builders import make_features, toy_map
-
-from dgcloc.io.features import open_h5, write_features
+from builders import make_features, toy_map, write_features_file
 
 
 def dgcloc(*args, cwd=None):
@@ -32,9 +30,7 @@ def assert_clean_error(proc, *fragments):
 @pytest.fixture
 def workdir(tmp_path, rng):
     """A small valid work directory: features of db images a, b, c and a toy map."""
-    with open_h5(tmp_path / "features.h5", "w") as fd:
-        for name in "abc":
-            write_features(fd, name, make_features(rng, 20))
+    write_features_file(tmp_path / "features.h5", {n: make_features(rng, 20) for n in "abc"})
     toy_map().save(tmp_path / "map.h5")
     (tmp_path / "pairs-query.txt").write_text("q.jpg a\nq.jpg b\n")
     (tmp_path / "queries.txt").write_text("q.jpg SIMPLE_PINHOLE 100 100 50 50 50\n")
@@ -135,7 +131,7 @@ def test_evaluate_matching_k_needs_grouped_samples(tmp_path):
     textures = Path(package.__file__).parent / "data" / "sacre_coeur"
     proc = dgcloc("train-data", "synthetic", "--output", cache, "-n", 2, "--textures", textures)
     assert proc.returncode == 0, proc.stderr
-    for k, fragment in ((10, "--db-per-query"), (0, "at least 1")):
+    for k, fragment in ((10, "--db-per-query"), (0, "--k must be an integer ≥ 1")):
         assert_clean_error(dgcloc("evaluate-matching", "--samples", cache, "--output",
                                   tmp_path / "out", "--k", k), fragment)
 

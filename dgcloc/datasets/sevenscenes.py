@@ -233,7 +233,8 @@ TRIANGULATED_NOTE = "TRIANGULATED_BY_DGCLOC.txt"
 
 
 def triangulate_scene(
-    root: Path, scene: str, output: Path | None = None, num_threads: int = 1
+    root: Path, scene: str, output: Path | None = None, num_threads: int = 1,
+    progress: bool = False,
 ) -> Path:
     """A Sattler-layout SfM model of all train + test frames, triangulated from ``pose.txt``.
 
@@ -253,7 +254,8 @@ def triangulate_scene(
     valid = {n: p for n, p in poses.items() if p is not None}
     camera = CENTRED_7SCENES.color_camera()  # Sattler's models: PINHOLE 525 525 320 240
     output = Path(output) if output is not None else Path(root) / SFM_DIR / scene / "triangulated"
-    model = triangulate(scene_dir, {n: camera for n in valid}, valid, output, num_threads)
+    model = triangulate(scene_dir, {n: camera for n in valid}, valid, output, num_threads,
+                        progress)
     test_names = [n for n in test if n in valid]
     write_text_atomic(output / "list_test.txt", "".join(f"{n}\n" for n in test_names))
     write_text_atomic(

@@ -16,6 +16,8 @@ import h5py
 import numpy as np
 
 from ..errors import DgclocError
+from ..geometry import Camera
+from ..provenance import Provenance, read_h5
 
 
 @dataclass
@@ -48,6 +50,21 @@ def list_h5_names(path: Path) -> list[str]:
 
         fd.visititems(visit)
     return sorted(names)
+
+
+def features_provenance(path: Path) -> Provenance:
+    """The extraction settings a features file records (refused when it records none)."""
+    with open_h5(path, "r") as fd:
+        return read_h5(fd, Path(path), "extract")
+
+
+def check_image_size(name: str, camera: Camera, features: Features, path: Path) -> None:
+    """A query camera must describe the image its keypoints were detected in."""
+    size = (camera.width, camera.height)
+    if tuple(features.image_size) != size:
+        raise DgclocError(
+            f"query {name!r}: the query list gives a {size[0]}x{size[1]} camera, but the image "
+            f"was {features.image_size[0]}x{features.image_size[1]} when extracted", path)
 
 
 def open_h5(path: Path, mode: str) -> h5py.File:

@@ -54,6 +54,12 @@ class Matcher(Protocol):
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D: ...
 
 
+def describe_matcher(matcher: Matcher) -> dict:
+    """Name and settings (``describe()`` where the matcher has one), for provenance records."""
+    describe = getattr(matcher, "describe", None)
+    return describe() if callable(describe) else {"name": matcher.name}
+
+
 def merge_matches(per_image: Sequence[Matches2D3D]) -> Matches2D3D:
     """Merge-after-match (spec §1.4): union of pairs, keeping the max score of each
     (keypoint, point) pair. A keypoint may end up matched to several 3D points."""

@@ -17,26 +17,43 @@ skipped; more than ``max_points`` are randomly subsampled with a fixed seed.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
 
+from ..errors import DgclocError
+from ..options import COUNT, NON_NEGATIVE_INT, UNIT_INTERVAL, bounded, check_fields
+from ..provenance import file_digest
 from . import register
 from .base import DatabaseView, Matches2D3D, QueryView, merge_matches
+
+MERGE_MODES = ("after", "before")
 
 
 @dataclass(frozen=True)
 class DGCGNNMatcherConfig:
     weights: Path | None = None
     merge: Literal["after", "before"] = "after"
-    threshold: float = 0.5
-    min_points: int = 10
-    max_points: int = 1024
-    seed: int = 933  # the reference's evaluation seed
+    threshold: float = bounded(0.5, UNIT_INTERVAL, "--match-threshold")
+    min_points: int = bounded(10, COUNT)
+    max_points: int = bounded(1024, COUNT)
+    seed: int = bounded(933, NON_NEGATIVE_INT)  # the reference's evaluation seed
     bf16: bool = False
+
+    def __post_init__(self) -> None:
+        if self.merge not in MERGE_MODES:
+            raise DgclocError(f"--merge must be 'after' or 'before', got {self.merge!r}")
+        check_fields(self)
+
+    @property
+    def weights_path(self) -> Path:
+        """The weights file the matcher loads (the shipped one when none is given)."""
+        from .. import DEFAULT_WEIGHTS
+
+        return self.weights if self.weights is not None else DEFAULT_WEIGHTS
 
 
 def colors_to_unit(rgb: np.ndarray) -> np.ndarray:
@@ -57,6 +74,12 @@ class DGCGNNMatcher:
             threshold=threshold, bf16=bf16, **options,
         )
         self.model = load_matcher(self.conf.weights)
+
+    def describe(self) -> dict:
+        """Settings and the weights' content digest (not their path, which may move)."""
+        settings = {k: v for k, v in asdict(self.conf).items() if k != "weights"}
+        return {"name": self.name, **settings,
+                "weights_sha256": file_digest(self.conf.weights_path)}
 
     def _subsample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         if n <= self.conf.max_points:

@@ -7,10 +7,11 @@ only against its keypoints that carry a 3D point; results are merged per query.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..options import Bounds, bounded, check_fields
 from ..pairs import rootsift
 from . import register
 from .base import DatabaseView, Matches2D3D, QueryView, merge_matches
@@ -18,8 +19,11 @@ from .base import DatabaseView, Matches2D3D, QueryView, merge_matches
 
 @dataclass(frozen=True)
 class SiftNNConfig:
-    ratio_threshold: float = 0.8
+    ratio_threshold: float = bounded(0.8, Bounds(low=0, high=1, low_open=True))
     mutual: bool = True
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 def match_descriptors(
@@ -49,6 +53,9 @@ class SiftNNMatcher:
 
     def __init__(self, ratio_threshold: float = 0.8, mutual: bool = True):
         self.conf = SiftNNConfig(ratio_threshold, mutual)
+
+    def describe(self) -> dict:
+        return {"name": self.name, **asdict(self.conf)}
 
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
         per_image = []

@@ -1,0 +1,448 @@
+"""Bad input through the real command line, as a new user gives it (issue 12).
+
+Every case runs ``dgcloc`` as a subprocess next to a finished run on real photos (Maupertuis,
+one held-out query) and asserts the exit code, one message line without a traceback, and
+that none of the run's files changed. Stage files from other runs, maps of another scene,
+bad numbers, bad query lists and bad names are all refused before anything is written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from dgcloc.io.atomic import atomic_path, remove_stale_temporaries
+from dgcloc.io.text import read_poses, write_poses, write_query_list
+from dgcloc.pipeline import holdout_queries
+
+QUERY = "01.jpg"
+
+
+def dgcloc(*args, timeout=300, **kwargs):
+    return subprocess.run([sys.executable, "-m", "dgcloc.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, **kwargs)
+
+
+def message_lines(proc) -> list[str]:
+    """stderr without rich's progress bars (which a terminal would redraw in place)."""
+    return [ln for ln in proc.stderr.splitlines() if ln.strip() and "━" not in ln]
+
+
+def digests(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@dataclass
+class Run:
+    """A finished whole run (``good``) and the files a user would have beside it."""
+
+    root: Path
+    images: Path
+    model: Path
+    good: Path
+    queries: Path
+    gt: Path
+    other: Path  # stage files of other runs and scenes
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Run:
+    data = shared_path("data", "real", "maupertuis_colmap_kapture")
+    root = tmp_path_factory.mktemp("untrusted")
+    images, model = data / "images", data / "reconstruction"
+    good, other = root / "good", root / "other"
+    other.mkdir()
+    proc = dgcloc("localize", "--images", images, "--sfm", model, "--holdout", QUERY,
+                  "--workdir", good)
+    assert proc.returncode == 0, proc.stderr
+    cams, gt = holdout_queries(model, [QUERY])
+    write_query_list(root / "queries.txt", cams)
+    write_poses(root / "gt.txt", gt)
+    # Features of another run: other settings.
+    assert dgcloc("extract", "--images", images, "--output", other / "features-512.h5",
+                  "--max-keypoints", 512).returncode == 0
+    # Another scene: the same photos, another reconstruction (points moved by 1 unit).
+    scene2 = other / "model2"
+    scene2.mkdir()
+    for name in ("cameras.txt", "images.txt"):
+        shutil.copy(model / name, scene2 / name)
+    lines = []
+    for line in (model / "points3D.txt").read_text().splitlines():
+        tokens = line.split()
+        if line.startswith("#") or len(tokens) < 8:
+            lines.append(line)
+            continue
+        tokens[1:4] = [repr(float(v) + 1.0) for v in tokens[1:4]]
+        lines.append(" ".join(tokens))
+    (scene2 / "points3D.txt").write_text("\n".join(lines) + "\n")
+    proc = dgcloc("map", "--sfm", scene2, "--features", good / "features.h5", "--holdout",
+                  QUERY, "--output", other / "map-scene2.h5")
+    assert proc.returncode == 0, proc.stderr
+    return Run(root, images, model, good, root / "queries.txt", root / "gt.txt", other)
+
+
+def query_list(tmp: Path, line: str) -> Path:
+    path = tmp / "queries.txt"
+    path.write_text(line + "\n")
+    return path
+
+
+CAMERA = "SIMPLE_PINHOLE 1919 1079 1847.53 959.5 539.5"
+
+
+def stage_localize(r: Run, **given) -> list:
+    """``dgcloc localize --matches`` on the good run, with some files replaced."""
+    args = {"--matches": r.good / "matches-sift-nn.h5", "--queries": r.queries,
+            "--features": r.good / "features.h5", "--map": r.good / "map.h5",
+            "--workdir": r.good, **given}
+    return ["localize", *[v for kv in args.items() for v in kv]]
+
+
+def stage_match(r: Run, **given) -> list:
+    args = {"--queries": r.queries, "--features": r.good / "features.h5",
+            "--map": r.good / "map.h5", "--pairs": r.good / "pairs-query.txt",
+            "--output": r.good / "matches-sift-nn.h5", **given}
+    return ["match", *[v for kv in args.items() for v in kv]]
+
+
+def whole(r: Run, *extra) -> list:
+    return ["localize", "--images", r.images, "--sfm", r.model, "--holdout", QUERY,
+            "--workdir", r.good, *extra]
+
+
+def truncated_jpeg(tmp: Path) -> list:
+    folder = tmp / "images"
+    folder.mkdir()
+    image = cv2.imread(str(shared_path("data", "real", "maupertuis_colmap_kapture", "images",
+                                       QUERY)))
+    data = cv2.imencode(".jpg", image)[1].tobytes()
+    (folder / "cut.jpg").write_bytes(data[: len(data) // 2])
+    return ["extract", "--images", folder, "--output", tmp / "features.h5"]
+
+
+def log_of_other_poses(r: Run, tmp: Path) -> list:
+    poses = tmp / "poses.txt"
+    poses.write_text((r.good / "poses.txt").read_text().replace(" 0.", " 0.1", 1))
+    return ["report", "--poses", poses, "--gt", r.gt, "--log", r.good / "poses_log.json",
+            "--output", tmp / "rep"]
+
+
+def not_json(tmp: Path) -> Path:
+    path = tmp / "log.json"
+    path.write_text("poses: yes\n")
+    return path
+
+
+def gt_of(tmp: Path, names: list[str]) -> Path:
+    path = tmp / "gt.txt"
+    path.write_text("".join(f"{n} 1 0 0 0 0 0 0\n" for n in names))
+    return path
+
+
+# (id, command line from (run, scratch folder), exit code, fragments of the message line)
+Case = tuple[str, Callable[[Run, Path], list], int, tuple[str, ...]]
+CASES: list[Case] = [
+    # --- stage files that belong to another run or scene
+    ("features of another run (localize)",
+     lambda r, t: stage_localize(r, **{"--features": r.other / "features-512.h5"}), 1,
+     ("made from another features file", "features-512.h5")),
+    ("features of another run (match)",
+     lambda r, t: stage_match(r, **{"--features": r.other / "features-512.h5"}), 1,
+     ("map.h5 was made from another features file",)),
+    ("map of another scene", lambda r, t: stage_localize(r, **{"--map": r.other / "map-scene2.h5"}),
+     1, ("matches-sift-nn.h5 was made from another map file", "map-scene2.h5")),
+    ("features file as the map",
+     lambda r, t: stage_localize(r, **{"--map": r.good / "features.h5"}), 1,
+     ("not a dgcloc map file",)),
+    ("extract into a file of other settings",
+     lambda r, t: ["extract", "--images", r.images, "--output", r.good / "features.h5",
+                   "--max-keypoints", 100], 1, ("other settings", "max_keypoints 1024 → 100",
+                                                "--overwrite")),
+    ("query camera other than at match time",
+     lambda r, t: stage_localize(r, **{"--queries": query_list(
+         t, f"{QUERY} SIMPLE_PINHOLE 1919 1079 1800 959.5 539.5")}), 1,
+     ("matched with another camera",)),
+    ("query size other than the image",
+     lambda r, t: stage_match(r, **{"--queries": query_list(
+         t, f"{QUERY} SIMPLE_PINHOLE 1000 1079 1847.53 959.5 539.5")}), 1,
+     ("1000x1079 camera", "1919x1079")),
+    # --- numbers out of range: refused before any stage runs
+    *[(f"localize {opt} {val}", lambda r, t, o=opt, v=val: whole(r, o, v), 1, (msg,))
+      for opt, val, msg in [
+          ("--topk", -1, "--topk must be an integer ≥ 1, got -1"),
+          ("--topk", 0, "--topk must be an integer ≥ 1"),
+          ("--iterations", 0, "--iterations must be an integer ≥ 1"),
+          ("--confidence", 0, "--confidence must be in (0, 1)"),
+          ("--confidence", 1.5, "--confidence must be in (0, 1), got 1.5"),
+          ("--max-error-px", 0, "--max-error-px must be > 0"),
+          ("--max-error-px", "nan", "--max-error-px must be > 0, got nan"),
+          ("--seed", -1, "--seed must be an integer ≥ 0"),
+          ("--solver", "ceres", "--solver must be one of opencv, pycolmap"),
+          ("--merge", "middle", "--merge must be 'after' or 'before'"),
+      ]],
+    ("localize --match-threshold 1.5",
+     lambda r, t: whole(r, "--matcher", "dgcgnn", "--match-threshold", 1.5), 1,
+     ("--match-threshold must be in [0, 1], got 1.5",)),
+    ("localize --topk abc", lambda r, t: whole(r, "--topk", "abc"), 2,
+     ("Invalid value for '--topk'", "dgcloc localize --help")),
+    ("match --topk 0", lambda r, t: [*stage_match(r), "--topk", 0], 1, ("--topk must be",)),
+    ("pairs --topk -1", lambda r, t: ["pairs", "--workdir", r.good, "--topk", -1], 1,
+     ("--topk must be",)),
+    ("extract --max-keypoints 0",
+     lambda r, t: ["extract", "--images", r.images, "--output", t / "f.h5", "--max-keypoints",
+                   0], 1, ("--max-keypoints must be an integer ≥ 1",)),
+    ("map --max-align-px 0",
+     lambda r, t: ["map", "--sfm", r.model, "--workdir", r.good, "--max-align-px", 0], 1,
+     ("--max-align-px must be > 0",)),
+    ("demo --topk 0", lambda r, t: ["demo", "--workdir", t, "--topk", 0], 1,
+     ("--topk must be",)),
+    ("evaluate-matching --k 0",
+     lambda r, t: ["evaluate-matching", "--samples", t / "s.h5", "--output", t, "--k", 0], 1,
+     ("--k must be",)),
+    ("bench --runs 0", lambda r, t: ["bench", "--runs", 0], 1, ("--runs must be",)),
+    ("train-data -n 0",
+     lambda r, t: ["train-data", "synthetic", "--output", t / "s.h5", "-n", 0], 1,
+     ("-n must be",)),
+    ("train --max-steps 0",
+     lambda r, t: ["train", "--config", t / "c.json", "--max-steps", 0], 1,
+     ("--max-steps must be",)),
+    ("report --pictures -1",
+     lambda r, t: ["report", "--run", f"a={r.good}", "--output", t, "--pictures", -1], 1,
+     ("--pictures must be",)),
+    # --- query lists
+    *[(f"query list: {what}", lambda r, t, ln=line: stage_match(r, **{"--queries":
+                                                                 query_list(t, ln)}), 1, msgs)
+      for what, line, msgs in [
+          ("focal 0", f"{QUERY} SIMPLE_PINHOLE 1919 1079 0 959.5 539.5",
+           ("line 1", "focal length f must be > 0, got 0")),
+          ("negative focal", f"{QUERY} SIMPLE_PINHOLE 1919 1079 -1847.53 959.5 539.5",
+           ("focal length f must be > 0",)),
+          ("infinite parameter", f"{QUERY} SIMPLE_PINHOLE 1919 1079 1847.53 inf 539.5",
+           ("line 1",)),
+          ("width not a number", f"{QUERY} SIMPLE_PINHOLE wide 1079 1847.53 959.5 539.5",
+           ("width 'wide' is not an integer",)),
+          ("duplicate name", f"{QUERY} {CAMERA}\n{QUERY} {CAMERA}", ("already listed on line 1",)),
+          ("absolute name", f"/etc/{QUERY} {CAMERA}", ("absolute path",)),
+          ("name outside the image root", f"../{QUERY} {CAMERA}", ("outside the image folder",)),
+      ]],
+    ("image list with '..'",
+     lambda r, t: ["extract", "--images", r.images, "--output", t / "f.h5", "--image-list",
+                   query_list(t, "../../etc/passwd")], 1, ("outside the image folder",)),
+    # --- other silent or traceback cases
+    ("map --holdout leaving no points",
+     lambda r, t: ["map", "--sfm", r.model, "--features", r.good / "features.h5",
+                   "--output", r.good / "map.h5", "--holdout", "00.jpg", "--holdout",
+                   "02.jpg", "--holdout", "03.jpg"], 1, ("no 3D points", "nothing was written")),
+    ("truncated JPEG", lambda r, t: truncated_jpeg(t), 1, ("truncated",)),
+    ("report --log not JSON",
+     lambda r, t: ["report", "--poses", r.good / "poses.txt", "--gt", r.gt, "--log",
+                   not_json(t), "--output", t / "rep"], 1, ("log.json", "JSON")),
+    ("report --log of other poses", log_of_other_poses, 1, ("belongs to other poses",)),
+    ("poses of other images than the ground truth",
+     lambda r, t: ["report", "--poses", r.good / "poses.txt", "--gt",
+                   gt_of(t, ["zz.jpg"]), "--output", t / "rep"], 1, ("same image names",)),
+    ("--gt that misses a query",
+     lambda r, t: ["localize", "--images", r.images, "--sfm", r.model, "--holdout", QUERY,
+                   "--gt", gt_of(t, ["00.jpg"]), "--workdir", t / "w"], 1,
+     ("no ground-truth pose", QUERY)),
+    ("--holdout with --queries", lambda r, t: whole(r, "--queries", r.queries), 1,
+     ("either --queries or --holdout",)),
+    ("--dataset with --images",
+     lambda r, t: ["localize", "--dataset", "7scenes", "--scene", "stairs", "--root", t,
+                   "--images", r.images], 1, ("--images cannot be given with it",)),
+    ("data check --route foo",
+     lambda r, t: ["data", "check", "--dataset", "7scenes", "--root", t, "--route", "foo"], 1,
+     ("no 'foo' route",)),
+    ("--output in a whole run", lambda r, t: whole(r, "--output", t / "p.txt"), 1,
+     ("--output is for stage mode",)),
+    ("map --output without features",
+     lambda r, t: ["map", "--sfm", r.model, "--output", t / "map.h5"], 1,
+     ("give --features or --workdir",)),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_refused_in_one_line(run, tmp_path, case):
+    _, build, code, fragments = case
+    before = digests(run.good)
+    proc = dgcloc(*build(run, tmp_path))
+    lines = message_lines(proc)
+    assert proc.returncode == code, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+    assert "queries" not in lines[0] or "1 queries" not in lines[0]
+    assert digests(run.good) == before, "a refused command changed the run's files"
+
+
+# (id, command line, fragments of the single warning line); the command succeeds.
+WARNINGS: list[tuple[str, Callable[[Run, Path], list], tuple[str, ...]]] = [
+    ("duplicate pair lines",
+     lambda r, t: stage_match(r, **{"--pairs": _pairs(t, ["02.jpg", "02.jpg", "03.jpg"]),
+                                    "--output": t / "m.h5"}), ("repeated", "pairs.txt")),
+    ("pairs naming images outside the map",
+     lambda r, t: stage_match(r, **{"--pairs": _pairs(t, ["02.jpg", "zz.jpg"]),
+                                    "--output": t / "m.h5"}), ("does not hold", "zz.jpg")),
+    ("poses partly outside the ground truth",
+     lambda r, t: ["report", "--poses", _poses_plus(r, t), "--gt", r.gt, "--output", t / "r"],
+     ("same image names",)),
+]
+
+
+def _pairs(tmp: Path, dbs: list[str]) -> Path:
+    path = tmp / "pairs.txt"
+    path.write_text("".join(f"{QUERY} {d}\n" for d in dbs))
+    return path
+
+
+def _poses_plus(r: Run, tmp: Path) -> Path:
+    path = tmp / "poses.txt"
+    line = (r.good / "poses.txt").read_text()
+    path.write_text(line + line.replace(QUERY, "zz.jpg"))
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", WARNINGS, ids=[c[0] for c in WARNINGS])
+def test_suspicious_input_is_warned_about(run, tmp_path, case):
+    _, build, fragments = case
+    before = digests(run.good)
+    proc = dgcloc(*build(run, tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    warnings = [ln for ln in message_lines(proc) if ln.startswith("warning:")]
+    assert len(warnings) == 1, proc.stderr
+    for fragment in fragments:
+        assert fragment in warnings[0], warnings[0]
+    assert digests(run.good) == before
+
+
+@pytest.mark.slow
+def test_duplicate_pairs_do_not_fill_the_topk(run, tmp_path):
+    from dgcloc.io.matches import read_all_matches
+
+    pairs = _pairs(tmp_path, ["02.jpg", "02.jpg", "02.jpg", "03.jpg"])
+    proc = dgcloc(*stage_match(run, **{"--pairs": pairs, "--output": tmp_path / "m.h5"}),
+                  "--topk", 2)
+    assert proc.returncode == 0, proc.stderr
+    assert read_all_matches(tmp_path / "m.h5")[QUERY].db_images == ["02.jpg", "03.jpg"]
+
+
+@pytest.mark.slow
+def test_holdout_rerun_after_full_map_does_not_leak(run, tmp_path):
+    """`dgcloc map` (full) then a whole run with --holdout in the same folder: the query's
+    own points must not localize it; the rerun gives the fresh folder's pose."""
+    work = tmp_path / "reused"
+    assert dgcloc("extract", "--images", run.images, "--workdir", work).returncode == 0
+    assert dgcloc("map", "--sfm", run.model, "--workdir", work).returncode == 0
+    proc = dgcloc("localize", "--images", run.images, "--sfm", run.model, "--holdout", QUERY,
+                  "--topk", 5, "--workdir", work)
+    assert proc.returncode == 0, proc.stderr
+    fresh = tmp_path / "fresh"
+    assert dgcloc("localize", "--images", run.images, "--sfm", run.model, "--holdout", QUERY,
+                  "--topk", 5, "--workdir", fresh).returncode == 0
+    reused, new = read_poses(work / "poses.txt")[QUERY], read_poses(fresh / "poses.txt")[QUERY]
+    np.testing.assert_allclose(reused.translation, new.translation, atol=1e-9)
+    np.testing.assert_allclose(reused.rotation, new.rotation, atol=1e-9)
+    # The map that holds the query's own points is gone: the rebuilt one lacks its image.
+    from dgcloc.scene_map import SceneMap
+
+    assert QUERY not in SceneMap.load(work / "map.h5").image_names
+
+
+@pytest.mark.slow
+def test_stage_mode_names_outputs_after_the_matcher(run, tmp_path):
+    work = tmp_path / "w"
+    shutil.copytree(run.good, work)
+    shutil.copy(work / "matches-sift-nn.h5", work / "matches-other.h5")
+    for matches in ("matches-sift-nn.h5", "matches-other.h5"):
+        proc = dgcloc("localize", "--matches", work / matches, "--queries", run.queries,
+                      "--gt", run.gt, "--workdir", work)
+        assert proc.returncode == 0, proc.stderr
+        assert "1 queries" not in proc.stdout
+    for tag in ("sift-nn", "other"):
+        assert (work / f"poses-{tag}.txt").exists() and (work / f"poses-{tag}_log.json").exists()
+        assert (work / f"report-{tag}" / "report.json").exists()
+    proc = dgcloc("localize", "--matches", work / "matches-other.h5", "--queries", run.queries,
+                  "--workdir", work, "--output", tmp_path / "mine.txt")
+    assert proc.returncode == 0 and (tmp_path / "mine_log.json").exists()
+    proc = dgcloc("report", "--poses", work / "poses-other.txt", "--gt", run.gt, "--log",
+                  work / "poses-other_log.json", "--output", tmp_path / "rep")
+    assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_prints_one_line(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dgcloc.cli", "bench", "--runs", "100000", "--sizes", "256",
+         "--output", str(tmp_path / "bench.json")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(10)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    lines = message_lines(subprocess.CompletedProcess([], 130, "", err))
+    assert len(lines) == 1 and lines[0].startswith("interrupted"), err
+    assert not (tmp_path / "bench.json").exists()
+
+
+def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
+    """SIGKILL leaves ``.<name>.<pid>.*.tmp``; the next write of the output removes it."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    stale = tmp_path / f".map.h5.{child.pid}.abcdef.tmp"
+    stale.write_bytes(b"half a file")
+    alive = tmp_path / f".map.h5.{os.getppid()}.abcdef.tmp"  # a live process's: kept
+    alive.write_bytes(b"in progress")
+    with atomic_path(tmp_path / "map.h5") as tmp:
+        tmp.write_bytes(b"done")
+    assert not stale.exists() and alive.exists()
+    assert (tmp_path / "map.h5").read_bytes() == b"done"
+    assert remove_stale_temporaries(tmp_path / "map.h5") == []
+
+
+def test_dataset_protocol_keeps_the_given_pnp_options():
+    """With --dataset the protocol preset is the base and every given option overrides it."""
+    from dgcloc.cli import _pnp
+    from dgcloc.localize import confs
+
+    conf = _pnp("dgcgnn", {"iterations": 500, "seed": 3, "solver": None, "max_error_px": None})
+    assert (conf.iterations, conf.seed) == (500, 3)
+    assert conf.max_error_normalized == confs["dgcgnn"].max_error_normalized
+    conf = _pnp("dgcgnn", {"max_error_px": 8.0})
+    assert conf.max_error_px == 8.0 and conf.max_error_normalized is None
+
+
+@pytest.mark.slow
+def test_benchmark_notes_reach_the_report(run, tmp_path):
+    """A dataset scene's protocol caveats are written into report.json and report.md."""
+    from dgcloc.datasets import PROTOCOLS, SceneInputs
+    from dgcloc.pipeline import RunConfig, run_scene, scene_from_dataset
+
+    cams, gt = holdout_queries(run.model, [QUERY])
+    protocol = PROTOCOLS[("7scenes", "sfm")]
+    inputs = SceneInputs(
+        dataset="7scenes", scene="maupertuis", route="sfm", images=run.images, queries=cams,
+        gt=gt, db_names=["00.jpg", "02.jpg", "03.jpg"], pairs=None, protocol=protocol,
+        sfm=run.model, notes=["model triangulated by dgcloc, not comparable to hloc"])
+    run_scene(scene_from_dataset(inputs), tmp_path / "w", RunConfig(), progress=False)
+    report = json.loads((tmp_path / "w" / "report.json").read_text())
+    assert "model triangulated by dgcloc, not comparable to hloc" in report["notes"]
+    assert protocol.notes in report["notes"]
+    assert "model triangulated by dgcloc" in (tmp_path / "w" / "report.md").read_text()
