@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import sys
 from pathlib import Path
@@ -484,10 +485,11 @@ def report(
     if threshold:
         try:
             thresholds = tuple(tuple(float(v) for v in s.split(",")) for s in threshold)
-            if any(len(t) != 2 for t in thresholds):
+            if any(len(t) != 2 or not all(0 < v < math.inf for v in t) for t in thresholds):
                 raise ValueError
         except ValueError:
-            raise DgclocError(f"thresholds must look like 0.25,2; got {threshold}") from None
+            raise DgclocError("--threshold must be 'T,R' with positive numbers, like 0.25,2; "
+                              f"got {' '.join(threshold)}") from None
     timings = None
     if log is not None:
         from .provenance import file_digest
@@ -613,11 +615,12 @@ def train_data(
     ] = False,
 ):
     """Build training samples (query keypoints vs. db 3D points with GT) into an h5 cache."""
-    from .options import COUNT, check_number
+    from .options import COUNT, NON_NEGATIVE_INT, check_number
     from .training.cache import main as cache_main
 
     if n is not None:
         check_number("-n", n, COUNT)
+    check_number("--seed", seed, NON_NEGATIVE_INT)
     check_number("--db-per-query", db_per_query, COUNT)
     path = cache_main(kind, output, n, seed, overwrite, trust_pickle=trust_pickle,
                       images=images or (), sfm=sfm or (),

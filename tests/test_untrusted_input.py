@@ -142,6 +142,11 @@ def log_of_other_poses(r: Run, tmp: Path) -> list:
             "--output", tmp / "rep"]
 
 
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
 def not_json(tmp: Path) -> Path:
     path = tmp / "log.json"
     path.write_text("poses: yes\n")
@@ -221,6 +226,18 @@ CASES: list[Case] = [
     ("train --max-steps 0",
      lambda r, t: ["train", "--config", t / "c.json", "--max-steps", 0], 1,
      ("--max-steps must be",)),
+    ("train config with lr 0",
+     lambda r, t: ["train", "--config", _write(t / "c.json", '{"lr": 0}')], 1,
+     ("c.json", "lr must be > 0, got 0")),
+    ("train config with npts high < low",
+     lambda r, t: ["train", "--config", _write(t / "c.json", '{"npts": [500, 100]}')], 1,
+     ("npts must be [low, high] with low ≤ high",)),
+    ("train-data --seed -1",
+     lambda r, t: ["train-data", "synthetic", "--output", t / "s.h5", "--seed", -1], 1,
+     ("--seed must be an integer ≥ 0",)),
+    ("report --threshold -1,2",
+     lambda r, t: ["report", "--poses", r.good / "poses.txt", "--gt", r.gt, "--output", t,
+                   "--threshold", "-1,2"], 1, ("--threshold must be 'T,R' with positive",)),
     ("report --pictures -1",
      lambda r, t: ["report", "--run", f"a={r.good}", "--output", t, "--pictures", -1], 1,
      ("--pictures must be",)),

@@ -32,6 +32,15 @@ from ..localize import confs as pnp_confs
 from ..localize import estimate_pose
 from ..model import DGCGNN, DGCGNNConfig, save_matcher
 from ..model.losses import classifier_loss, ot_loss
+from ..options import (
+    COUNT,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    UNIT_INTERVAL,
+    bounded,
+    check_fields,
+    check_number,
+)
 from .cache import CachedSampleDataset, SyntheticDataset, make_source
 from .samples import MatchingSample
 
@@ -48,18 +57,20 @@ class TrainConfig:
     output: str = "outputs/train"
     train_caches: list[str] = field(default_factory=list)
     val_caches: list[str] = field(default_factory=list)
-    synthetic_per_epoch: int = 0  # on-the-fly renders added to every training epoch
+    # on-the-fly renders added to every training epoch
+    synthetic_per_epoch: int = bounded(0, NON_NEGATIVE_INT, "synthetic_per_epoch")
     synthetic_textures: list[str] = field(default_factory=list)
     model: dict = field(default_factory=dict)  # DGCGNNConfig overrides
-    lr: float = 1e-3
-    batch_size: int = 8
-    epochs: int = 50
-    max_steps: int | None = None
-    seed: int = 93
+    lr: float = bounded(1e-3, POSITIVE, "lr")
+    batch_size: int = bounded(8, COUNT, "batch_size")
+    epochs: int = bounded(50, COUNT, "epochs")
+    max_steps: int | None = bounded(None, COUNT)
+    seed: int = bounded(93, NON_NEGATIVE_INT)
     outlier_rate: tuple[float, float] = (0.5, 0.5)
     npts: tuple[int, int] = (100, 1024)
-    checkpoint_every: int = 50  # steps between resumable checkpoints
-    num_threads: int | None = None
+    # steps between resumable checkpoints
+    checkpoint_every: int = bounded(50, COUNT, "checkpoint_every")
+    num_threads: int | None = bounded(None, COUNT, "num_threads")
     device: str = "auto"
     # Validation metric that picks best.ckpt: "loss" (lowest, the reference's choice), or
     # "auc@1" / "auc@5" / "auc@10" / "precision" (highest). The validation loss can rise
@@ -70,6 +81,15 @@ class TrainConfig:
         if self.select_by not in SELECT_BY:
             raise DgclocError(f"select_by must be one of {', '.join(SELECT_BY)}, "
                               f"got {self.select_by!r}")
+        check_fields(self)
+        for name, bounds in (("outlier_rate", UNIT_INTERVAL), ("npts", COUNT)):
+            pair = getattr(self, name)
+            if not isinstance(pair, list | tuple) or len(pair) != 2:
+                raise DgclocError(f"{name} must be a [low, high] pair, got {pair!r}")
+            for value in pair:
+                check_number(name, value, bounds)
+            if pair[0] > pair[1]:
+                raise DgclocError(f"{name} must be [low, high] with low ≤ high, got {pair!r}")
 
     @classmethod
     def from_file(cls, path: Path, **overrides) -> TrainConfig:
@@ -85,7 +105,10 @@ class TrainConfig:
         if unknown:
             raise DgclocError(f"unknown training options {sorted(unknown)}", path)
         data.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(**data)
+        try:
+            return cls(**data)
+        except DgclocError as err:
+            raise DgclocError(str(err), path) from None
 
 
 @dataclass
