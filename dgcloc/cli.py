@@ -271,33 +271,46 @@ def localize(
     map_path: Annotated[Path | None, typer.Option("--map", help="map.h5 (stage mode).")] = None,
     output: Annotated[
         Path | None,
-        typer.Option(help="Stage mode: poses file to write [default: poses-<matcher>.txt in "
-                          "--workdir, named after the matches file]; its log goes beside it."),
+        typer.Option(help="Stage mode: poses file to write (default: poses-<matcher>.txt in "
+                          "--workdir, named after the matches file); its log goes beside it."),
     ] = None,
     matcher: Annotated[str, typer.Option(help="Matcher name.")] = "sift-nn",
     topk: Annotated[
         int | None,
-        typer.Option(help="Database images per query [default: 10, or the dataset protocol's]."),
+        typer.Option(help="Database images per query (default: 10, or the dataset protocol's)."),
     ] = None,
     weights: Weights = None,
     merge: Merge = "after",
     match_threshold: MatchThreshold = 0.5,
     bf16: Bf16 = False,
     solver: Annotated[
-        str | None, typer.Option(help="opencv | pycolmap [default: opencv].")
+        str | None, typer.Option(help="opencv | pycolmap (default: opencv).")
     ] = None,
-    method: Annotated[str | None, typer.Option(help="ap3p | p3p (opencv) [default: ap3p].")] = None,
+    method: Annotated[str | None, typer.Option(help="ap3p | p3p (opencv) (default: ap3p).")] = None,
     max_error_px: Annotated[
         float | None,
-        typer.Option(help="RANSAC threshold in pixels, divided by the focal length [default: 12]."),
+        typer.Option(help="RANSAC threshold in pixels, divided by the focal length (default: 12)."),
     ] = None,
     iterations: Annotated[
-        int | None, typer.Option(help="RANSAC iterations [default: 10000].")
+        int | None, typer.Option(help="RANSAC iterations (default: 10000).")
     ] = None,
     confidence: Annotated[
-        float | None, typer.Option(help="RANSAC confidence, in (0, 1) [default: 0.9999].")
+        float | None, typer.Option(help="RANSAC confidence, in (0, 1) (default: 0.9999).")
     ] = None,
-    seed: Annotated[int | None, typer.Option(help="RANSAC seed [default: 0].")] = None,
+    seed: Annotated[int | None, typer.Option(help="RANSAC seed (default: 0).")] = None,
+    verify: Annotated[
+        bool,
+        typer.Option(help="Reject poses with weak support (docs/localization_benchmark.md); "
+                          "--no-verify writes every estimated pose, hloc-style."),
+    ] = True,
+    min_inliers: Annotated[
+        int | None, typer.Option(help="Verification: fewest PnP inliers (default: 20).")
+    ] = None,
+    min_coverage: Annotated[
+        float | None,
+        typer.Option(help="Verification: least fraction of an 8x8 image grid holding an "
+                          "inlier (default: 0.05)."),
+    ] = None,
     units: Annotated[str, typer.Option(help="Units of the scene, for reports.")] = "scene units",
 ):
     """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run.
@@ -309,6 +322,7 @@ def localize(
     overrides = {"solver": solver, "method": method, "max_error_px": max_error_px,
                  "iterations": iterations, "confidence": confidence, "seed": seed}
     options = _matcher_options(matcher, weights, merge, match_threshold, bf16)
+    verify_conf = _verify(verify, min_inliers, min_coverage)
     if topk is not None:
         from .options import COUNT, check_number
 
@@ -322,7 +336,7 @@ def localize(
             raise DgclocError(f"--dataset takes its inputs from the dataset; {given[0]} "
                               "cannot be given with it")
         _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk,
-                          overrides)
+                          overrides, verify_conf)
         return
     pnp = _pnp("default", overrides)
     if workdir is None:
@@ -336,7 +350,7 @@ def localize(
                               "--queries, --features, --map (and --gt)")
         _localize_stage(workdir, matches, queries, pnp, gt, units,
                         features or workdir / "features.h5", map_path or workdir / "map.h5",
-                        output)
+                        output, verify_conf)
         return
     if output is not None:
         raise DgclocError("--output is for stage mode (--matches); a whole run writes into "
@@ -347,12 +361,23 @@ def localize(
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
               RunConfig(matcher=matcher, topk=topk or 10, pnp=pnp, units=units,
-                        matcher_options=options),
+                        matcher_options=options, verify=verify_conf),
               console=console)
     n_ok = sum(r.success for r in out.results)
     console.print(f"localized {n_ok} of {_plural(len(out.results), 'query', 'queries')} "
                   f"→ {out.poses}")
     console.print(f"report: {out.report}")
+
+
+def _verify(enabled: bool, min_inliers: int | None, min_coverage: float | None):
+    from .verification import VerifyConfig
+
+    given = {k: v for k, v in (("min_inliers", min_inliers), ("min_coverage", min_coverage))
+             if v is not None}
+    if given and not enabled:
+        raise DgclocError("--min-inliers / --min-coverage are verification thresholds; "
+                          "they cannot be given with --no-verify")
+    return VerifyConfig(enabled=enabled, **given)
 
 
 def _pnp(preset: str, overrides: dict):
@@ -368,7 +393,8 @@ def _pnp(preset: str, overrides: dict):
     return configure(conf, **overrides)
 
 
-def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk, overrides):
+def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk, overrides,
+                      verify):
     """A benchmark scene (or all) with the dataset's protocol defaults."""
     from .datasets import DATASETS, PROTOCOLS, prepare_scene
     from .pipeline import RunConfig, run_scene, scene_from_dataset
@@ -389,7 +415,8 @@ def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, to
         inputs = prepare_scene(dataset, name, root, out, route)
         conf = RunConfig(matcher=matcher, matcher_options=options,
                          topk=topk if topk is not None else inputs.protocol.topk,
-                         pnp=_pnp(inputs.protocol.pnp, overrides), units=inputs.units)
+                         pnp=_pnp(inputs.protocol.pnp, overrides), units=inputs.units,
+                         verify=verify)
         console.print(f"[bold]{dataset} / {name}[/] ({inputs.protocol.name}, route {route})")
         res = run_scene(scene_from_dataset(inputs), out, conf,
                         title=f"{dataset} {name} ({matcher}, {inputs.protocol.name})",
@@ -399,7 +426,8 @@ def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, to
                       f"→ {res.poses}")
 
 
-def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map_path, output):
+def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map_path, output,
+                    verify):
     """PnP on a matches file. The poses are named after it (``matches-dgcgnn.h5`` →
     ``poses-dgcgnn.txt``, report in ``report-dgcgnn/``), so two matchers share a workdir."""
     from .evaluation import check_gt_coverage, evaluate_poses
@@ -416,8 +444,8 @@ def _localize_stage(workdir, matches, queries, pnp, gt, units, feature_path, map
         check_gt_coverage(cams, gt_poses, gt)
     tag = Path(matches).stem.removeprefix("matches-") or "matches"
     poses_path = output or workdir / f"poses-{tag}.txt"
-    results, inputs = localize_all(feature_path, map_path, matches, cams, pnp)
-    poses, log = write_pose_outputs(poses_path, results, pnp, cams, inputs)
+    results, inputs = localize_all(feature_path, map_path, matches, cams, pnp, verify=verify)
+    poses, log = write_pose_outputs(poses_path, results, pnp, cams, inputs, verify)
     n_ok = sum(r.success for r in results)
     console.print(f"localized {n_ok} of {_plural(len(results), 'query', 'queries')} → {poses} "
                   f"(log {log})")
@@ -567,8 +595,8 @@ def data_triangulate(
     dataset: Annotated[str, typer.Option(help="Only 7scenes.")] = "7scenes",
     output: Annotated[
         Path | None,
-        typer.Option(help="Model folder [default: <root>/7scenes_sfm_triangulated/<scene>/"
-                          "triangulated, where the SfM route looks]."),
+        typer.Option(help="Model folder (default: <root>/7scenes_sfm_triangulated/<scene>/"
+                          "triangulated, where the SfM route looks)."),
     ] = None,
 ):
     """Triangulate a 7Scenes SfM model from the dataset's poses, in Sattler's layout.
@@ -750,6 +778,54 @@ def bench(
     for size in sizes or ():
         check_number("--sizes", size, COUNT)
     bench_module.main(output, sizes=tuple(sizes or (256, 512, 1024)), runs=runs, threads=threads)
+
+
+benchmark_app = typer.Typer(help="Benchmarks on real captures.", no_args_is_help=True)
+app.add_typer(benchmark_app, name="benchmark")
+
+
+def _default_shared() -> Path:
+    """``$DGCLOC_SHARED``, else the ``shared/`` folder beside a source checkout."""
+    import os
+
+    if os.environ.get("DGCLOC_SHARED"):
+        return Path(os.environ["DGCLOC_SHARED"])
+    return Path(__file__).resolve().parents[2] / "shared"
+
+
+@benchmark_app.command("localization")
+def benchmark_localization(
+    output: Annotated[Path, typer.Option(help="Folder for records, tables and plots.")] = Path(
+        "outputs/benchmark"),
+    shared: Annotated[
+        Path | None,
+        typer.Option(help="The shared data folder (default: $DGCLOC_SHARED, else ../shared "
+                          "beside the checkout)."),
+    ] = None,
+    scene: Annotated[
+        list[str] | None, typer.Option(help="Only these scenes (see docs). Repeatable.")
+    ] = None,
+    split: Annotated[str, typer.Option(help="validation | evaluation | all.")] = "all",
+    matcher: Annotated[
+        list[str] | None, typer.Option(help="Matchers (default: sift-nn and dgcgnn).")
+    ] = None,
+    solver: Annotated[
+        list[str] | None, typer.Option(help="PnP solvers (default: opencv and pycolmap).")
+    ] = None,
+    folds: Annotated[
+        int, typer.Option(help="Folds of every-5th hold-outs: 5 = every image a query once, "
+                               "1 = the single split.")
+    ] = 5,
+    weights: Weights = None,
+):
+    """Localize held-out photos of real captures against maps re-triangulated without them."""
+    from . import benchmark
+
+    options = {"dgcgnn": {"weights": weights}} if weights is not None else None
+    md = benchmark.main(shared or _default_shared(), output, scene or (), split,
+                        matcher or ("sift-nn", "dgcgnn"), solver or ("opencv", "pycolmap"),
+                        options, folds, console=console)
+    console.print(f"benchmark: {md}")
 
 
 @app.command("matchers")

@@ -28,6 +28,7 @@ from .options import (
     bounded,
     check_fields,
 )
+from .verification import Verification, VerifyConfig
 
 MIN_MATCHES = 4
 
@@ -46,6 +47,12 @@ class PnPConfig:
     iterations: int = bounded(10_000, COUNT)
     confidence: float = bounded(0.9999, PROBABILITY_OPEN)
     refine: bool = True
+    # OpenCV: LO-style refinement after RANSAC + LM (re-select the inliers under the current
+    # pose, robust Cauchy least squares on them, repeat until the set is stable). Off in the
+    # paper's protocol ("dgcgnn"), which runs one LM.
+    local_optimization: bool = True
+    lo_iterations: int = bounded(10, COUNT)
+    lo_loss_scale_px: float = bounded(1.0, POSITIVE)  # Cauchy scale, as COLMAP's refinement
     seed: int = bounded(0, NON_NEGATIVE_INT)
     min_inliers: int = bounded(MIN_MATCHES, Bounds(low=MIN_MATCHES, integer=True))
 
@@ -72,9 +79,11 @@ class PnPConfig:
 confs: dict[str, PnPConfig] = {
     # Robust default for localization with any matcher.
     "default": PnPConfig(),
-    # The DGC-GNN / GoMatch evaluation protocol (spec §4.1).
+    # The DGC-GNN / GoMatch evaluation protocol (spec §4.1): AP3P, 0.001 on the z=1 plane,
+    # 1000 iterations, confidence 0.99, one LM on the RANSAC inliers.
     "dgcgnn": PnPConfig(
-        max_error_px=None, max_error_normalized=0.001, iterations=1000, confidence=0.99
+        max_error_px=None, max_error_normalized=0.001, iterations=1000, confidence=0.99,
+        local_optimization=False,
     ),
     # hloc's localize_sfm: pycolmap LO-RANSAC, 12 px.
     "hloc": PnPConfig(solver="pycolmap", max_error_px=12.0),
@@ -92,10 +101,27 @@ class PoseResult:
     inlier_mask: np.ndarray
     time_s: float
     failure: str | None = None
+    verification: Verification | None = None
+    rejected_pose: Rigid3d | None = None  # the estimate that verification refused
 
     @property
     def success(self) -> bool:
         return self.cam_from_world is not None
+
+    @property
+    def estimate(self) -> Rigid3d | None:
+        """The RANSAC pose, accepted or not (what hloc-style output would write)."""
+        return self.cam_from_world if self.cam_from_world is not None else self.rejected_pose
+
+    def verified(self, conf: VerifyConfig) -> PoseResult:
+        """This result under ``conf``: a pose failing it becomes a failure with its reasons."""
+        if not conf.enabled or self.verification is None or self.cam_from_world is None:
+            return self
+        reasons = self.verification.failures(conf)
+        if not reasons:
+            return self
+        return replace(self, cam_from_world=None, rejected_pose=self.cam_from_world,
+                       failure="rejected by verification: " + "; ".join(reasons))
 
     def log_record(self) -> dict:
         return {
@@ -105,13 +131,16 @@ class PoseResult:
             "num_inliers": self.num_inliers,
             "time_s": round(self.time_s, 6),
             "failure": self.failure,
-            "cam_from_world": None
-            if self.cam_from_world is None
-            else {
-                "qvec_wxyz": self.cam_from_world.quat_wxyz.tolist(),
-                "tvec": self.cam_from_world.translation.tolist(),
-            },
+            "cam_from_world": _pose_record(self.cam_from_world),
+            "verification": None if self.verification is None else self.verification.to_dict(),
+            "rejected_cam_from_world": _pose_record(self.rejected_pose),
         }
+
+
+def _pose_record(pose: Rigid3d | None) -> dict | None:
+    if pose is None:
+        return None
+    return {"qvec_wxyz": pose.quat_wxyz.tolist(), "tvec": pose.translation.tolist()}
 
 
 def _fail(name: str, n: int, start: float, reason: str) -> PoseResult:
@@ -137,7 +166,58 @@ def _opencv(bearings, points3d, camera, conf):
         rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], np.eye(3), None, rvec, tvec)
     mask = np.zeros(len(points3d), bool)
     mask[inliers] = True
-    return Rigid3d(cv2.Rodrigues(rvec)[0], tvec.ravel()), mask
+    if conf.refine and conf.local_optimization:
+        scale = conf.lo_loss_scale_px / camera.mean_focal
+        rvec, tvec, mask = local_optimization(obj[:, 0], img[:, 0], rvec.ravel(), tvec.ravel(),
+                                              conf.threshold_normalized(camera), scale,
+                                              conf.lo_iterations, mask)
+    return Rigid3d(cv2.Rodrigues(rvec)[0], np.asarray(tvec).ravel()), mask
+
+
+def _residuals(params: np.ndarray, points3d: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+    """Reprojection residuals on the z=1 plane of ``params`` = (rvec, tvec)."""
+    cam = points3d @ cv2.Rodrigues(params[:3])[0].T + params[3:]
+    z = np.where(np.abs(cam[:, 2:]) > 1e-12, cam[:, 2:], 1e-12)
+    return (cam[:, :2] / z - bearings).ravel()
+
+
+def local_optimization(
+    points3d: np.ndarray,
+    bearings: np.ndarray,
+    rvec: np.ndarray,
+    tvec: np.ndarray,
+    threshold: float,
+    loss_scale: float,
+    iterations: int,
+    mask: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """LO-RANSAC-style refinement of a pose on bearings (K = I).
+
+    One LM on the RANSAC inliers leaves the pose pulled by matches anywhere inside the
+    (generous) RANSAC threshold. Here the inliers are re-selected under the current pose and the
+    pose re-fitted on them with a robust Cauchy loss (scale ``loss_scale``, COLMAP's choice
+    for its refinement), until the inlier set stops changing. Returns (rvec, tvec, inliers);
+    the input pose is kept if refitting ever loses support.
+    """
+    from scipy.optimize import least_squares
+
+    params = np.concatenate([np.ravel(rvec), np.ravel(tvec)]).astype(np.float64)
+    best = (params, mask)
+    for _ in range(iterations):
+        current = best[1]
+        if current.sum() < MIN_MATCHES:
+            break
+        fit = least_squares(_residuals, best[0], args=(points3d[current], bearings[current]),
+                            loss="cauchy", f_scale=loss_scale, method="trf", x_scale="jac")
+        errors = np.linalg.norm(_residuals(fit.x, points3d, bearings).reshape(-1, 2), axis=1)
+        cam_z = points3d @ cv2.Rodrigues(fit.x[:3])[0][2] + fit.x[5]
+        inliers = (errors < threshold) & (cam_z > 0)
+        if inliers.sum() < max(MIN_MATCHES, int(0.9 * best[1].sum())):
+            break  # the refit lost support: keep what we had
+        best = (fit.x, inliers)
+        if np.array_equal(inliers, current):
+            break
+    return best[0][:3], best[0][3:], best[1]
 
 
 def _pycolmap(keypoints, points3d, camera, conf):

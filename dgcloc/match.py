@@ -175,10 +175,15 @@ def main(
     return matches_path
 
 
-def points_by_id(scene_map: SceneMap, point3D_ids: np.ndarray) -> np.ndarray:
-    """World xyz of COLMAP point ids (ids in a map are sorted)."""
+def point_index_by_id(scene_map: SceneMap, point3D_ids: np.ndarray) -> np.ndarray:
+    """Map point indices of COLMAP point ids (ids in a map are sorted)."""
     index = np.searchsorted(scene_map.point_ids, point3D_ids)
     index = np.clip(index, 0, max(scene_map.num_points - 1, 0))
     if len(point3D_ids) and not np.all(scene_map.point_ids[index] == point3D_ids):
         raise DgclocError("matches refer to 3D points that are not in the map")
-    return scene_map.xyz[index]
+    return index.astype(np.int64)
+
+
+def points_by_id(scene_map: SceneMap, point3D_ids: np.ndarray) -> np.ndarray:
+    """World xyz of COLMAP point ids."""
+    return scene_map.xyz[point_index_by_id(scene_map, point3D_ids)]

@@ -20,6 +20,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import track
 
@@ -40,6 +41,8 @@ from .pairs import retrieval_pairs
 from .provenance import Provenance, file_digest, fingerprint, read_h5_file, require_input
 from .report import print_report, write_report
 from .scene_map import SceneMap
+from .verification import VerifyConfig, support_images
+from .verification import verify as verify_pose
 
 STAGES_FILE = "stages.json"
 
@@ -51,6 +54,7 @@ class RunConfig:
     topk: int = bounded(10, COUNT)
     max_keypoints: int = bounded(1024, COUNT)
     pnp: PnPConfig = field(default_factory=PnPConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
     units: str = "scene units"
 
     def __post_init__(self) -> None:
@@ -116,12 +120,16 @@ def localize_all(
     queries: Mapping[str, Camera],
     conf: PnPConfig,
     progress: bool = True,
+    verify: VerifyConfig | None = None,
 ) -> tuple[list[PoseResult], dict[str, str]]:
-    """PnP for every query; also returns the fingerprints of the stage files it used.
+    """PnP and verification for every query; also returns the fingerprints of the stage
+    files it used. A pose that fails ``verify`` is a failure with its reasons (and kept in the
+    result as ``rejected_pose``); ``verify.enabled=False`` accepts every estimated pose.
 
     The matches file must have been made from these features and this map, and with the
     same query cameras: anything else would give confident poses from mismatched data.
     """
+    verify = verify or VerifyConfig()
     features_prov, smap = match_stage.load_inputs(feature_path, map_path)
     matches_prov = read_h5_file(matches_path, "match")
     require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
@@ -144,9 +152,17 @@ def localize_all(
         if len(m) and int(m.keypoint_index.max()) >= len(features):
             raise DgclocError(f"query {name!r}: matches refer to keypoints the features file "
                               "does not have", matches_path)
-        xyz = match_stage.points_by_id(smap, m.point3D_id)
-        results.append(estimate_pose(name, features.keypoints[m.keypoint_index], xyz,
-                                     queries[name], conf))
+        points = match_stage.point_index_by_id(smap, m.point3D_id)
+        keypoints = features.keypoints[m.keypoint_index]
+        result = estimate_pose(name, keypoints, smap.xyz[points], queries[name], conf)
+        if result.success:
+            db = np.array([smap.image_index(d) for d in m.db_images if d in smap.image_names],
+                          np.int64)
+            inlier_points = np.unique(points[result.inlier_mask])
+            support = support_images(inlier_points, smap.track_offsets, smap.track_image, db)
+            result.verification = verify_pose(keypoints, result.inlier_mask,
+                                              features.image_size, support, verify.grid)
+        results.append(result.verified(verify))
     inputs = {"features": features_prov.fingerprint, "map": smap.provenance.fingerprint,
               "matches": matches_prov.fingerprint}
     return results, inputs
@@ -158,15 +174,17 @@ def log_path_for(poses_path: Path) -> Path:
 
 
 def write_pose_outputs(poses_path: Path, results: Sequence[PoseResult], conf: PnPConfig,
-                       cameras: Mapping[str, Camera], inputs: Mapping[str, str]):
+                       cameras: Mapping[str, Camera], inputs: Mapping[str, str],
+                       verify: VerifyConfig | None = None):
     """``poses.txt`` (hloc results) and its log, which records what the poses came from and
     the digest of the poses file, so a report never pairs a log with other poses."""
     poses_path = Path(poses_path)
+    verify = verify or VerifyConfig()
     log_path = log_path_for(poses_path)
     write_poses(poses_path, {r.name: r.cam_from_world for r in results if r.success})
     records = [{**r.log_record(), "camera": asdict(cameras[r.name])} for r in results]
-    prov = Provenance.create("localize", {"pnp": asdict(conf)}, inputs)
-    log = {"pnp": asdict(conf), "provenance": asdict(prov),
+    prov = Provenance.create("localize", {"pnp": asdict(conf), "verify": asdict(verify)}, inputs)
+    log = {"pnp": asdict(conf), "verify": asdict(verify), "provenance": asdict(prov),
            "poses_sha256": file_digest(poses_path), "queries": records}
     write_text_atomic(log_path, json.dumps(log, indent=2))
     return poses_path, log_path
@@ -337,9 +355,9 @@ def run_scene(
 
     t = time.perf_counter()
     results, inputs = localize_all(feature_path, smap, matches_path, query_cams, conf.pnp,
-                                   progress)
+                                   progress, conf.verify)
     poses_path, log_path = write_pose_outputs(workdir / "poses.txt", results, conf.pnp,
-                                              query_cams, inputs)
+                                              query_cams, inputs, conf.verify)
     timings["localize"] = time.perf_counter() - t
 
     title = title or f"dgcloc localize ({conf.matcher}, top-{conf.topk})"

@@ -298,7 +298,9 @@ CASES: list[Case] = [
 def test_bad_input_is_refused_in_one_line(run, tmp_path, case):
     _, build, code, fragments = case
     before = digests(run.good)
-    proc = dgcloc(*build(run, tmp_path))
+    args = build(run, tmp_path)
+    inputs = digests(tmp_path)  # the bad inputs the case wrote; nothing may be added
+    proc = dgcloc(*args)
     lines = message_lines(proc)
     assert proc.returncode == code, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stderr
@@ -307,6 +309,7 @@ def test_bad_input_is_refused_in_one_line(run, tmp_path, case):
         assert fragment in lines[0], lines[0]
     assert "queries" not in lines[0] or "1 queries" not in lines[0]
     assert digests(run.good) == before, "a refused command changed the run's files"
+    assert digests(tmp_path) == inputs, "a refused command wrote something"
 
 
 # (id, command line, fragments of the single warning line); the command succeeds.
@@ -417,6 +420,27 @@ def test_ctrl_c_prints_one_line(tmp_path):
     lines = message_lines(subprocess.CompletedProcess([], 130, "", err))
     assert len(lines) == 1 and lines[0].startswith("interrupted"), err
     assert not (tmp_path / "bench.json").exists()
+
+
+@pytest.mark.slow
+def test_sigkill_leftovers_are_cleaned_by_the_next_run(tmp_path):
+    """A stage killed with SIGKILL leaves its temporary file; the next write removes it."""
+    import dgcloc
+
+    images = Path(dgcloc.__file__).parent / "data" / "sacre_coeur"
+    output = tmp_path / "features.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "dgcloc.cli", "extract", "--images",
+                             str(images), "--output", str(output)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".features.h5.*.tmp")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert list(tmp_path.glob(".features.h5.*.tmp")) and not output.exists()
+    rerun = dgcloc("extract", "--images", images, "--output", output)
+    assert rerun.returncode == 0, rerun.stderr
+    assert output.exists() and not list(tmp_path.glob(".features.h5.*.tmp"))
 
 
 def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):

@@ -1,0 +1,349 @@
+"""The localization benchmark of real captures (``dgcloc benchmark localization``).
+
+Every scene is a real photo set from ``shared/`` that the shipped DGC-GNN was not trained on.
+Per scene:
+
+1. a reference model: pycolmap SfM of all photos (7Scenes: the dataset's poses, triangulated);
+2. every 5th registered image (sorted by name) is held out as a query, its reference pose is the
+   ground truth; fold ``f`` holds out images ``f, f+5, …``, and the default five folds make
+   every registered image a query once (``--folds 1`` is the single split);
+3. the map's model is **re-triangulated** from the reference poses of the other images only
+   (COLMAP SIFT on them, poses fixed), so a held-out image contributes no point;
+4. the scene depth = the median camera-to-point distance over the map's observations; errors
+   and thresholds are relative to it: recall at (1 % of depth, 2°) and (5 %, 10°).
+
+Each matcher × solver run localizes every query with verification *recorded but not applied*,
+so any acceptance rule can be scored afterwards (:func:`summarize`): recall, median errors, the
+**precision of accepted poses** (the fraction of accepted poses within (5 %, 10°)) and the time
+per query. Scenes are split into ``validation`` (every choice is tuned there) and ``evaluation``
+(only reported).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from rich.console import Console
+
+from . import features as extract_stage
+from . import match as match_stage
+from . import matchers, scene_map
+from .errors import DgclocError
+from .evaluation import pose_error
+from .geometry import Camera, Rigid3d, camera_center
+from .io.atomic import write_text_atomic
+from .io.text import read_pairs, write_pairs, write_poses
+from .localize import PnPConfig, confs
+from .options import Bounds, check_number
+from .pairs import retrieval_pairs
+from .pipeline import localize_all
+from .provenance import fingerprint
+from .verification import VerifyConfig
+
+Split = Literal["validation", "evaluation"]
+THRESHOLDS = ((0.01, 2.0), (0.05, 10.0))  # (fraction of the scene depth, degrees)
+PRECISION_THRESHOLD = THRESHOLDS[1]
+QUERY_EVERY = 5  # every 5th registered image is a query; also the number of folds
+TOPK = 10
+
+
+@dataclass(frozen=True)
+class BenchmarkScene:
+    """One real capture of the benchmark; ``path`` is relative to the shared folder."""
+
+    name: str
+    path: str
+    split: Split
+    reference: Literal["sfm", "7scenes"]
+    licence: str
+    kind: str
+
+    def images(self, shared: Path) -> Path:
+        root = Path(shared) / self.path
+        return root / "images" if (root / "images").is_dir() else root
+
+
+SCENES: tuple[BenchmarkScene, ...] = (
+    BenchmarkScene("british_museum", "data/train/vggsfm_british_museum", "validation", "sfm",
+                   "CC BY-NC 4.0 (evaluation only)", "Internet photos, landmark facade"),
+    # Not trained on by the shipped model; a model trained on them must drop them from here.
+    BenchmarkScene("et", "data/train/bundler_et", "validation", "sfm", "GPL",
+                   "plush toy on books, indoor"),
+    BenchmarkScene("kermit", "data/train/bundler_kermit", "validation", "sfm", "GPL",
+                   "plush toy on a chair, indoor"),
+    BenchmarkScene("copr", "data/train/odm_copr", "validation", "sfm", "CC BY-SA 4.0",
+                   "low-altitude aerial, coastal dunes"),
+    BenchmarkScene("kitchen", "data/train/vggsfm_kitchen", "evaluation", "sfm",
+                   "CC BY-NC 4.0 (evaluation only)", "LEGO on a table, indoor 360°"),
+    BenchmarkScene("apple", "data/train/vggsfm_apple", "evaluation", "sfm",
+                   "CC BY-NC 4.0 (evaluation only)", "object on a table, indoor"),
+    BenchmarkScene("s06", "data/train/vggsfm_s06", "evaluation", "sfm",
+                   "CC BY-NC 4.0 (evaluation only)", "building entrance, outdoor"),
+    BenchmarkScene("statue", "data/train/vggsfm_statue", "evaluation", "sfm",
+                   "CC BY-NC 4.0 (evaluation only)", "statue in a station hall"),
+    BenchmarkScene("stairs", "data/real/7scenes_stairs_kapture", "evaluation", "7scenes",
+                   "MSR-LA (7-Scenes)", "7Scenes RGB-D frames, indoor"),
+    BenchmarkScene("sacre_coeur", "data/real/hloc_sacre_coeur/mapping", "evaluation", "sfm",
+                   "Flickr CC (hloc demo)", "tourist photos, wide baseline"),
+)
+
+
+def select_scenes(names: Sequence[str] = (), split: str = "all") -> list[BenchmarkScene]:
+    """The scenes named, or those of ``split`` (validation | evaluation | all)."""
+    if split not in ("validation", "evaluation", "all"):
+        raise DgclocError(f"--split must be validation, evaluation or all, got {split!r}")
+    by_name = {s.name: s for s in SCENES}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise DgclocError(f"unknown benchmark scene {unknown[0]!r}; scenes: "
+                          f"{', '.join(by_name)}")
+    chosen = [by_name[n] for n in names] if names else list(SCENES)
+    return [s for s in chosen if split == "all" or s.split == split]
+
+
+@dataclass
+class PreparedScene:
+    """The inputs of one benchmark scene, as :func:`prepare` leaves them on disk."""
+
+    scene: BenchmarkScene
+    fold: int
+    images: Path
+    db_model: Path
+    queries: dict[str, Camera]
+    gt: dict[str, Rigid3d]
+    db_names: list[str]
+    depth: float
+
+
+def _reference(scene: BenchmarkScene, shared: Path, out: Path, progress: bool) -> Path:
+    from .sfm import reconstruct
+
+    root = Path(shared) / scene.path
+    if scene.reference == "7scenes":
+        from .datasets.sevenscenes import triangulate_scene
+
+        target = out / "reference" / "model"
+        if not (target / "images.bin").exists():
+            triangulate_scene(root.parent, root.name, target, progress=progress)
+        return target
+    return reconstruct(scene.images(shared), out / "reference")
+
+
+def scene_depth(model_dir: Path) -> float:
+    """Median distance between each observing camera and its 3D point."""
+    rec = scene_map.read_model(model_dir)
+    distances = []
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        center = camera_center(Rigid3d.from_pycolmap(image.cam_from_world()))
+        ids = [p.point3D_id for p in image.points2D if p.has_point3D()]
+        if ids:
+            xyz = np.array([rec.points3D[i].xyz for i in ids])
+            distances.append(np.linalg.norm(xyz - center, axis=1))
+    if not distances:
+        raise DgclocError("the map model has no observations", model_dir)
+    return float(np.median(np.concatenate(distances)))
+
+
+def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
+            progress: bool = True) -> PreparedScene | None:
+    """Reference model, the queries of ``fold`` and the map model re-triangulated without them
+    (cached); None when the fold holds no image."""
+    from .sfm import triangulate
+
+    out = Path(out)
+    images = scene.images(shared)
+    if not images.is_dir():
+        raise DgclocError(f"benchmark scene {scene.name!r} not found (is --shared right?)",
+                          images)
+    reference = _reference(scene, shared, out, progress)
+    rec = scene_map.read_model(reference)
+    registered = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    cameras = {im.name: Camera.from_pycolmap(rec.cameras[im.camera_id]) for im in registered}
+    poses = {im.name: Rigid3d.from_pycolmap(im.cam_from_world()) for im in registered}
+    names = [im.name for im in registered]
+    query_names = names[fold::QUERY_EVERY]
+    if not query_names:
+        return None
+    db_names = [n for n in names if n not in set(query_names)]
+    db_model = out / f"fold{fold}" / "db_model"
+    stamp = fingerprint(reference=scene_map.model_digest(reference), db=db_names)
+    record = out / f"fold{fold}" / "db_model.json"
+    if not (record.exists() and json.loads(record.read_text()).get("fingerprint") == stamp):
+        triangulate(images, {n: cameras[n] for n in db_names}, {n: poses[n] for n in db_names},
+                    db_model, progress=progress)
+        write_text_atomic(record, json.dumps({"fingerprint": stamp, "db_images": db_names}))
+    return PreparedScene(scene, fold, images, db_model, {n: cameras[n] for n in query_names},
+                         {n: poses[n] for n in query_names}, db_names, scene_depth(db_model))
+
+
+@dataclass
+class QueryRecord:
+    """One query of one run: errors relative to the scene depth, verification, time."""
+
+    name: str
+    estimated: bool
+    translation_rel: float  # camera-centre error / scene depth (inf when no estimate)
+    rotation_deg: float
+    verification: dict | None
+    num_matches: int
+    time_s: float
+
+
+@dataclass
+class RunRecord:
+    """One matcher × solver on one scene (the queries of all its folds)."""
+
+    scene: str
+    split: str
+    matcher: str
+    solver: str
+    depth: float
+    queries: list[QueryRecord] = field(default_factory=list)
+
+
+def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
+              solvers: Sequence[str], matcher_options: dict | None = None,
+              progress: bool = True) -> list[RunRecord]:
+    """Every matcher × solver on one prepared scene; verification is recorded, not applied."""
+    out = Path(out)
+    feature_path, map_path = out / "features.h5", out / "map.h5"
+    wanted = sorted(set(prepared.db_names) | set(prepared.queries))
+    extract_stage.main(prepared.images, feature_path, wanted, "sift", progress=progress)
+    smap = scene_map.main(prepared.db_model, feature_path, map_path, progress=progress)
+    pairs_path = out / "pairs-query.txt"
+    topk = min(TOPK, len(prepared.db_names))
+    retrieval = retrieval_pairs(feature_path, list(prepared.queries), smap.image_names, topk)
+    write_pairs(pairs_path, retrieval)
+    records = []
+    for name in matcher_names:
+        matcher = matchers.create(name, **(matcher_options or {}).get(name, {}))
+        matches_path = out / f"matches-{name}.h5"
+        start = time.perf_counter()
+        match_stage.main(feature_path, smap, read_pairs(pairs_path), prepared.queries,
+                         matches_path, matcher, topk, progress=progress)
+        match_time = (time.perf_counter() - start) / len(prepared.queries)
+        for solver in solvers:
+            pnp = replace(confs["default"], solver=solver)
+            results, _ = localize_all(feature_path, smap, matches_path, prepared.queries, pnp,
+                                      progress=False, verify=VerifyConfig(enabled=False))
+            write_poses(out / f"poses-{name}-{solver}.txt",
+                        {r.name: r.estimate for r in results if r.estimate is not None})
+            run = RunRecord(prepared.scene.name, prepared.scene.split, name, solver,
+                            prepared.depth)  # one fold; merge_folds joins them
+            for r in results:
+                err = pose_error(r.name, r.estimate, prepared.gt[r.name])
+                run.queries.append(QueryRecord(
+                    r.name, r.estimate is not None, err.center_error / prepared.depth,
+                    err.rotation_deg,
+                    None if r.verification is None else r.verification.to_dict(),
+                    r.num_matches, match_time + r.time_s))
+            records.append(run)
+    return records
+
+
+def merge_folds(records: Iterable[RunRecord]) -> list[RunRecord]:
+    """One record per scene × matcher × solver, with the queries of every fold."""
+    merged: dict[tuple, RunRecord] = {}
+    splits = {s.name: s.split for s in SCENES}  # the registry is the one source of the split
+    for r in records:
+        key = (r.scene, r.matcher, r.solver)
+        if key not in merged:
+            merged[key] = RunRecord(r.scene, splits.get(r.scene, r.split), r.matcher, r.solver,
+                                    r.depth, [])
+        merged[key].queries += r.queries
+    return list(merged.values())
+
+
+def accepted(query: QueryRecord, verify: VerifyConfig) -> bool:
+    """Whether ``verify`` accepts the query's estimate."""
+    if not query.estimated or query.verification is None:
+        return False
+    if not verify.enabled:
+        return True
+    from .verification import Verification
+
+    return not Verification(**query.verification).failures(verify)
+
+
+def within(query: QueryRecord, threshold: tuple[float, float]) -> bool:
+    return query.translation_rel < threshold[0] and query.rotation_deg < threshold[1]
+
+
+def summarize(run: RunRecord, verify: VerifyConfig) -> dict:
+    """Recall, median errors, accepted-pose precision and time of one run under ``verify``."""
+    n = len(run.queries)
+    ok = [q for q in run.queries if accepted(q, verify)]
+    rel = [q.translation_rel if q in ok else np.inf for q in run.queries]
+    rot = [q.rotation_deg if q in ok else 180.0 for q in run.queries]
+    good = [q for q in ok if within(q, PRECISION_THRESHOLD)]
+    return {
+        "scene": run.scene, "split": run.split, "matcher": run.matcher, "solver": run.solver,
+        "queries": n, "accepted": len(ok),
+        **{f"recall@{t:g},{r:g}": sum(within(q, (t, r)) for q in ok) / n for t, r in THRESHOLDS},
+        "median_translation_rel": float(np.median(rel)) if n else float("nan"),
+        "median_rotation_deg": float(np.median(rot)) if n else float("nan"),
+        "precision": len(good) / len(ok) if ok else float("nan"),
+        "wrong_accepted": len(ok) - len(good),
+        "time_per_query_s": float(np.mean([q.time_s for q in run.queries])) if n else 0.0,
+    }
+
+
+def save_records(path: Path, records: Iterable[RunRecord]) -> None:
+    write_text_atomic(path, json.dumps([asdict(r) for r in records], indent=1,
+                                       default=_json_default))
+
+
+def load_records(path: Path) -> list[RunRecord]:
+    try:
+        data = json.loads(Path(path).read_text())
+        return [RunRecord(**{**r, "queries": [QueryRecord(**q) for q in r["queries"]]})
+                for r in data]
+    except (OSError, ValueError, TypeError, KeyError) as err:
+        raise DgclocError(f"not a benchmark records file ({err})", path) from None
+
+
+def _json_default(value):
+    return None if isinstance(value, float) and not np.isfinite(value) else str(value)
+
+
+def main(
+    shared: Path,
+    output: Path,
+    scene_names: Sequence[str] = (),
+    split: str = "all",
+    matcher_names: Sequence[str] = ("sift-nn", "dgcgnn"),
+    solvers: Sequence[str] = ("opencv", "pycolmap"),
+    matcher_options: dict | None = None,
+    folds: int = QUERY_EVERY,
+    progress: bool = True,
+    console: Console | None = None,
+) -> Path:
+    """Prepare and run the benchmark; write ``records.json``, the tables and the plots."""
+    check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
+    from .benchmark_report import write_report
+
+    console = console or Console()
+    for solver in solvers:
+        PnPConfig(solver=solver)  # refuse an unknown solver before any work
+    output = Path(output)
+    records: list[RunRecord] = []
+    for scene in select_scenes(scene_names, split):
+        for fold in range(folds):
+            prepared = prepare(scene, shared, output / "scenes" / scene.name, fold, progress)
+            if prepared is None:
+                continue
+            console.print(f"[bold]{scene.name}[/] ({scene.split}) fold {fold}: "
+                          f"{len(prepared.queries)} queries, {len(prepared.db_names)} db images, "
+                          f"depth {prepared.depth:.3g}")
+            records += run_scene(prepared, output / "runs" / scene.name / f"fold{fold}",
+                                 matcher_names, solvers, matcher_options, progress)
+            save_records(output / "records.json", records)
+    return write_report(merge_folds(records), output, console=console)

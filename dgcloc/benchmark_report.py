@@ -1,0 +1,126 @@
+"""Tables and plots of the localization benchmark (``benchmark.md``, ``benchmark.png``)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+
+from .benchmark import THRESHOLDS, QueryRecord, RunRecord, accepted, summarize, within
+from .io.atomic import atomic_path, write_text_atomic
+from .verification import VerifyConfig
+
+RULES = {"verified (default)": VerifyConfig(), "every pose": VerifyConfig(enabled=False)}
+
+
+def pooled(runs: Sequence[RunRecord], verify: VerifyConfig) -> dict:
+    """One summary over the queries of several scenes (errors are relative to each depth)."""
+    queries = [q for r in runs for q in r.queries]
+    merged = RunRecord("+".join(r.scene for r in runs), runs[0].split if runs else "",
+                       runs[0].matcher if runs else "", runs[0].solver if runs else "", 1.0,
+                       queries)
+    return summarize(merged, verify)
+
+
+def _pct(x: float) -> str:
+    return "–" if x != x else f"{100 * x:.0f} %"
+
+
+def _row(s: dict) -> str:
+    t = "∞" if not np.isfinite(s["median_translation_rel"]) else \
+        f"{100 * s['median_translation_rel']:.2f} %"
+    recall = " | ".join(_pct(s[f"recall@{a:g},{b:g}"]) for a, b in THRESHOLDS)
+    return (f"| {s['scene']} | {s['accepted']}/{s['queries']} | {recall} | {t} / "
+            f"{s['median_rotation_deg']:.2f}° | {_pct(s['precision'])} | {s['wrong_accepted']} | "
+            f"{s['time_per_query_s']:.2f} s |")
+
+
+HEADER = ("| scene | accepted | recall (1 %, 2°) | recall (5 %, 10°) | median t (% depth) / R | "
+          "precision | wrong accepted | time / query |\n|---|---|---|---|---|---|---|---|")
+
+
+def tables(records: Sequence[RunRecord]) -> str:
+    """Markdown: a summary per split, then one table per run (matcher × solver)."""
+    runs = sorted({(r.matcher, r.solver) for r in records})
+    out = []
+    for split in ("evaluation", "validation"):
+        chosen = [r for r in records if r.split == split]
+        if not chosen:
+            continue
+        out.append(f"## Summary, {split} scenes ({', '.join(sorted({r.scene for r in chosen}))})"
+                   "\n\nQueries of all scenes pooled; errors relative to each scene's depth.\n")
+        out.append("| run | output | accepted | recall (1 %, 2°) | recall (5 %, 10°) | "
+                   "median t / R | precision | wrong accepted |\n|---|---|---|---|---|---|---|---|")
+        for matcher, solver in runs:
+            group = [r for r in chosen if (r.matcher, r.solver) == (matcher, solver)]
+            for label, rule in RULES.items():
+                s = pooled(group, rule)
+                cells = _row(s).split(" | ")
+                out.append(f"| {matcher}, {solver} | {label} | " + " | ".join(cells[1:-1]) + " |")
+        out.append("")
+    for matcher, solver in runs:
+        for label, rule in RULES.items():
+            out.append(f"### {matcher}, {solver}: {label}\n\n{HEADER}")
+            for r in records:
+                if (r.matcher, r.solver) == (matcher, solver):
+                    out.append(_row(summarize(r, rule)))
+            out.append("")
+    return "\n".join(out)
+
+
+def plot(records: Sequence[RunRecord], path: Path) -> None:
+    """Cumulative relative translation error of the evaluation queries, every pose and verified."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4), dpi=100)
+    axes = fig.subplots(1, 2)
+    runs = sorted({(r.matcher, r.solver) for r in records})
+    for ax, (label, rule) in zip(axes, RULES.items(), strict=True):
+        drawn = False
+        for matcher, solver in runs:
+            qs: list[QueryRecord] = [q for r in records if r.split == "evaluation"
+                                     and (r.matcher, r.solver) == (matcher, solver)
+                                     for q in r.queries]
+            if not qs:
+                continue
+            errors = np.sort([100 * q.translation_rel if accepted(q, rule) else np.inf
+                              for q in qs])
+            ax.step(errors, np.arange(1, len(errors) + 1) / len(errors), where="post",
+                    label=f"{matcher}, {solver}")
+            drawn = True
+        ax.set_xscale("log")
+        ax.set_xlim(0.01, 100)
+        ax.set_ylim(0, 1)
+        ax.axvline(1, color="grey", lw=0.8, ls="--")
+        ax.axvline(5, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("camera-centre error (% of scene depth)")
+        ax.set_ylabel("fraction of evaluation queries")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+        if drawn:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+
+
+def write_report(records: Sequence[RunRecord], output: Path,
+                 console: Console | None = None) -> Path:
+    """``benchmark.md`` (tables), ``benchmark.png`` (curves), ``summary.json``; returns the md."""
+    output = Path(output)
+    md = output / "benchmark.md"
+    text = "# Localization benchmark\n\n" + tables(records)
+    write_text_atomic(md, text)
+    plot(records, output / "benchmark.png")
+    summary = [{**summarize(r, rule), "output": label} for r in records
+               for label, rule in RULES.items()]
+    write_text_atomic(output / "summary.json", json.dumps(summary, indent=1, default=str))
+    if console is not None:
+        console.print(text, highlight=False, markup=False)
+    return md
+
+
+__all__ = ["plot", "pooled", "tables", "within", "write_report"]

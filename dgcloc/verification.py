@@ -1,0 +1,102 @@
+"""Pose verification: is a RANSAC pose supported well enough to be reported?
+
+PnP-RANSAC returns *a* pose whenever four matches agree, and on hard queries those four may be
+outliers that happen to be consistent: a confident wrong pose, worse for a user than a refusal.
+A pose is accepted only when its support looks like that of a real match set:
+
+* ``num_inliers`` — wrong poses from chance consistency have few;
+* ``inlier_ratio`` — inliers over matches;
+* ``coverage`` — the fraction of the cells of a grid over the query image that hold an
+  inlier keypoint: a correct pose is supported across the image, a chance one by a cluster;
+* ``support_images`` — how many retrieved database images see at least
+  ``SUPPORT_MIN_POINTS`` inlier points: independent views that agree on the pose.
+
+The default thresholds were chosen on the localization benchmark's validation scenes only
+(docs/localization_benchmark.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .options import COUNT, UNIT_INTERVAL, bounded, check_fields
+
+SUPPORT_MIN_POINTS = 3
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Acceptance thresholds; ``enabled=False`` accepts every estimated pose (hloc-style)."""
+
+    enabled: bool = True
+    min_inliers: int = bounded(20, COUNT, "--min-inliers")
+    min_inlier_ratio: float = bounded(0.0, UNIT_INTERVAL, "--min-inlier-ratio")
+    min_coverage: float = bounded(0.05, UNIT_INTERVAL, "--min-coverage")
+    min_support_images: int = bounded(1, COUNT, "--min-support-images")
+    grid: int = bounded(8, COUNT)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+@dataclass(frozen=True)
+class Verification:
+    """The support of one estimated pose."""
+
+    num_inliers: int
+    inlier_ratio: float
+    coverage: float
+    support_images: int
+
+    def failures(self, conf: VerifyConfig) -> list[str]:
+        """Why the pose fails ``conf`` (empty: accepted)."""
+        tests = (
+            (self.num_inliers, conf.min_inliers, "inliers", "d"),
+            (self.inlier_ratio, conf.min_inlier_ratio, "inlier ratio", ".2f"),
+            (self.coverage, conf.min_coverage, "image coverage", ".2f"),
+            (self.support_images, conf.min_support_images, "supporting db images", "d"),
+        )
+        return [f"{name} {value:{fmt}} < {low:{fmt}}" for value, low, name, fmt in tests
+                if value < low]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def coverage(keypoints: np.ndarray, image_size: tuple[int, int], grid: int = 8) -> float:
+    """Fraction of a ``grid`` x ``grid`` partition of the image holding at least one point."""
+    if len(keypoints) == 0:
+        return 0.0
+    width, height = image_size
+    cols = np.clip((keypoints[:, 0] / width * grid).astype(int), 0, grid - 1)
+    rows = np.clip((keypoints[:, 1] / height * grid).astype(int), 0, grid - 1)
+    return len(np.unique(rows * grid + cols)) / grid**2
+
+
+def support_images(inlier_points: np.ndarray, track_offsets: np.ndarray,
+                   track_image: np.ndarray, db_images: np.ndarray) -> int:
+    """Retrieved db images (indices ``db_images`` into the map) that see at least
+    ``SUPPORT_MIN_POINTS`` of the inlier points (map point indices)."""
+    if len(inlier_points) == 0 or len(db_images) == 0:
+        return 0
+    starts, ends = track_offsets[inlier_points], track_offsets[inlier_points + 1]
+    lengths = ends - starts
+    entries = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
+    counts = np.bincount(track_image[entries], minlength=int(track_image.max(initial=0)) + 1)
+    db = db_images[db_images < len(counts)]
+    return int(np.sum(counts[db] >= SUPPORT_MIN_POINTS))
+
+
+def verify(keypoints: np.ndarray, inlier_mask: np.ndarray, image_size: tuple[int, int],
+           num_support_images: int, grid: int = 8) -> Verification:
+    """The :class:`Verification` of a pose from its matched keypoints and inlier mask."""
+    n = len(inlier_mask)
+    inliers = int(np.sum(inlier_mask))
+    return Verification(
+        num_inliers=inliers,
+        inlier_ratio=inliers / n if n else 0.0,
+        coverage=coverage(np.asarray(keypoints)[np.asarray(inlier_mask, bool)], image_size, grid),
+        support_images=num_support_images,
+    )

@@ -1,0 +1,75 @@
+"""The localization benchmark: scene protocol, scoring, and an end-to-end run on real photos."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from dgcloc import benchmark
+from dgcloc.benchmark import QueryRecord, RunRecord, merge_folds, select_scenes, summarize
+from dgcloc.errors import DgclocError
+from dgcloc.scene_map import read_model
+from dgcloc.verification import VerifyConfig
+
+
+def query(name, t_rel, r_deg, inliers=100, cov=0.3, estimated=True):
+    verification = {"num_inliers": inliers, "inlier_ratio": 0.5, "coverage": cov,
+                    "support_images": 3} if estimated else None
+    return QueryRecord(name, estimated, t_rel if estimated else np.inf,
+                       r_deg if estimated else 180.0, verification, 200, 0.5)
+
+
+def test_summary_counts_recall_precision_and_refusals():
+    run = RunRecord("s", "validation", "m", "opencv", 2.0, [
+        query("good", 0.004, 0.5),  # within (1 %, 2°)
+        query("ok", 0.03, 4.0),  # within (5 %, 10°) only
+        query("wrong", 0.5, 30.0),  # a confident wrong pose
+        query("weak", 0.8, 50.0, inliers=9, cov=0.02),  # wrong, with weak support
+        query("none", 0, 0, estimated=False),
+    ])
+    every = summarize(run, VerifyConfig(enabled=False))
+    assert (every["accepted"], every["recall@0.01,2"], every["recall@0.05,10"]) == (4, 0.2, 0.4)
+    assert every["precision"] == 0.5 and every["wrong_accepted"] == 2
+    verified = summarize(run, VerifyConfig(min_inliers=20, min_coverage=0.05))
+    assert verified["accepted"] == 3 and verified["wrong_accepted"] == 1  # "weak" refused
+    assert verified["recall@0.01,2"] == 0.2
+    refuse_all = summarize(run, VerifyConfig(min_inliers=101))
+    assert refuse_all["accepted"] == 0 and np.isnan(refuse_all["precision"])
+
+
+def test_scene_lists_keep_validation_and_evaluation_apart():
+    validation = {s.name for s in select_scenes(split="validation")}
+    evaluation = {s.name for s in select_scenes(split="evaluation")}
+    assert validation and len(evaluation) >= 6 and not validation & evaluation
+    with pytest.raises(DgclocError, match="unknown benchmark scene"):
+        select_scenes(["nowhere"])
+    with pytest.raises(DgclocError, match="--split must be"):
+        select_scenes(split="test")
+
+
+@pytest.mark.slow
+def test_benchmark_end_to_end_on_real_photos(tmp_path):
+    """The `et` photos: reference SfM, every 5th image held out, the map re-triangulated
+    without the held-out images, SIFT localization scored against the reference poses."""
+    shared = shared_path("data", "train", "bundler_et").parents[2]
+    md = benchmark.main(shared, tmp_path, ["et"], matcher_names=["sift-nn"],
+                        solvers=["opencv"], folds=1, progress=False)
+    prepared = benchmark.prepare(benchmark.select_scenes(["et"])[0], shared,
+                                 tmp_path / "scenes" / "et", 0, progress=False)  # cached
+    reference = read_model(tmp_path / "scenes" / "et" / "reference" / "model")
+    names = sorted(im.name for im in reference.images.values() if im.has_pose)
+    assert list(prepared.queries) == names[::benchmark.QUERY_EVERY]
+    db_model = read_model(prepared.db_model)
+    assert not set(prepared.queries) & {im.name for im in db_model.images.values()}
+    assert prepared.depth > 0
+
+    assert "## Summary, validation scenes (et)" in md.read_text()
+    assert (tmp_path / "benchmark.png").stat().st_size > 10_000
+    records = merge_folds(benchmark.load_records(tmp_path / "records.json"))
+    assert len(records) == 1 and len(records[0].queries) == len(prepared.queries)
+    best = min(records[0].queries, key=lambda q: q.translation_rel)
+    assert best.estimated and best.translation_rel < 0.05
+    assert best.verification["num_inliers"] > 20
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert {s["output"] for s in summary} == {"verified (default)", "every pose"}
