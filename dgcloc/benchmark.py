@@ -38,12 +38,13 @@ from .errors import DgclocError
 from .evaluation import pose_error
 from .geometry import Camera, Rigid3d, camera_center
 from .io.atomic import write_text_atomic
+from .io.features import features_provenance
 from .io.text import read_pairs, write_pairs, write_poses
 from .localize import PnPConfig, confs
 from .options import Bounds, check_number
 from .pairs import retrieval_pairs
 from .pipeline import localize_all
-from .provenance import fingerprint
+from .provenance import fingerprint, read_h5_file
 from .verification import VerifyConfig
 
 Split = Literal["validation", "evaluation"]
@@ -226,10 +227,17 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     for name in matcher_names:
         matcher = matchers.create(name, **(matcher_options or {}).get(name, {}))
         matches_path = out / f"matches-{name}.h5"
-        start = time.perf_counter()
-        match_stage.main(feature_path, smap, read_pairs(pairs_path), prepared.queries,
-                         matches_path, matcher, topk, progress=progress)
-        match_time = (time.perf_counter() - start) / len(prepared.queries)
+        lists = match_stage.topk_lists(read_pairs(pairs_path), prepared.queries, smap, topk)
+        expected = match_stage.provenance(features_provenance(feature_path), smap, lists,
+                                          matcher, topk, prepared.queries)
+        timing = out / f"matches-{name}.time.json"
+        if _provenance_or_none(matches_path) != expected.fingerprint or not timing.exists():
+            start = time.perf_counter()
+            match_stage.main(feature_path, smap, lists, prepared.queries, matches_path,
+                             matcher, topk, progress=progress)
+            write_text_atomic(timing, json.dumps(
+                {"per_query_s": (time.perf_counter() - start) / len(prepared.queries)}))
+        match_time = json.loads(timing.read_text())["per_query_s"]
         for solver in solvers:
             pnp = replace(confs["default"], solver=solver)
             results, _ = localize_all(feature_path, smap, matches_path, prepared.queries, pnp,
@@ -260,6 +268,14 @@ def merge_folds(records: Iterable[RunRecord]) -> list[RunRecord]:
                                     r.depth, [])
         merged[key].queries += r.queries
     return list(merged.values())
+
+
+def _provenance_or_none(path: Path) -> str | None:
+    """The fingerprint of an existing stage file (reused when it is what would be made)."""
+    try:
+        return read_h5_file(path, "match").fingerprint if Path(path).exists() else None
+    except DgclocError:
+        return None
 
 
 def accepted(query: QueryRecord, verify: VerifyConfig) -> bool:
@@ -340,8 +356,9 @@ def main(
             prepared = prepare(scene, shared, output / "scenes" / scene.name, fold, progress)
             if prepared is None:
                 continue
+            n_q, n_db = len(prepared.queries), len(prepared.db_names)
             console.print(f"[bold]{scene.name}[/] ({scene.split}) fold {fold}: "
-                          f"{len(prepared.queries)} queries, {len(prepared.db_names)} db images, "
+                          f"{n_q} {'query' if n_q == 1 else 'queries'}, {n_db} db images, "
                           f"depth {prepared.depth:.3g}")
             records += run_scene(prepared, output / "runs" / scene.name / f"fold{fold}",
                                  matcher_names, solvers, matcher_options, progress)

@@ -47,9 +47,9 @@ class PnPConfig:
     iterations: int = bounded(10_000, COUNT)
     confidence: float = bounded(0.9999, PROBABILITY_OPEN)
     refine: bool = True
-    # OpenCV: LO-style refinement after RANSAC + LM (re-select the inliers under the current
-    # pose, robust Cauchy least squares on them, repeat until the set is stable). Off in the
-    # paper's protocol ("dgcgnn"), which runs one LM.
+    # OpenCV: LO-RANSAC (OpenCV's P3P/AP3P minimal solver; every new best hypothesis is
+    # refined: inliers re-selected, robust Cauchy least squares, repeated). Off in the paper's
+    # protocol ("dgcgnn"): cv2.solvePnPRansac and one LM.
     local_optimization: bool = True
     lo_iterations: int = bounded(10, COUNT)
     lo_loss_scale_px: float = bounded(1.0, POSITIVE)  # Cauchy scale, as COLMAP's refinement
@@ -148,14 +148,18 @@ def _fail(name: str, n: int, start: float, reason: str) -> PoseResult:
 
 
 def _opencv(bearings, points3d, camera, conf):
-    flags = {"ap3p": cv2.SOLVEPNP_AP3P, "p3p": cv2.SOLVEPNP_P3P}[conf.method]
-    cv2.setRNGSeed(conf.seed)
     obj = np.ascontiguousarray(points3d, dtype=np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(bearings, dtype=np.float64).reshape(-1, 1, 2)
+    threshold = conf.threshold_normalized(camera)
+    if conf.refine and conf.local_optimization:
+        scale = conf.lo_loss_scale_px / camera.mean_focal
+        return lo_ransac(obj[:, 0], img[:, 0], threshold, scale, conf)
+    flags = {"ap3p": cv2.SOLVEPNP_AP3P, "p3p": cv2.SOLVEPNP_P3P}[conf.method]
+    cv2.setRNGSeed(conf.seed)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
         obj, img, np.eye(3), None,
         iterationsCount=conf.iterations,
-        reprojectionError=conf.threshold_normalized(camera),
+        reprojectionError=threshold,
         confidence=conf.confidence,
         flags=flags,
     )
@@ -166,12 +170,55 @@ def _opencv(bearings, points3d, camera, conf):
         rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], np.eye(3), None, rvec, tvec)
     mask = np.zeros(len(points3d), bool)
     mask[inliers] = True
-    if conf.refine and conf.local_optimization:
-        scale = conf.lo_loss_scale_px / camera.mean_focal
-        rvec, tvec, mask = local_optimization(obj[:, 0], img[:, 0], rvec.ravel(), tvec.ravel(),
-                                              conf.threshold_normalized(camera), scale,
-                                              conf.lo_iterations, mask)
-    return Rigid3d(cv2.Rodrigues(rvec)[0], np.asarray(tvec).ravel()), mask
+    return Rigid3d(cv2.Rodrigues(rvec)[0], tvec.ravel()), mask
+
+
+def _inliers(points3d: np.ndarray, bearings: np.ndarray, rotation: np.ndarray,
+             translation: np.ndarray, threshold: float) -> np.ndarray:
+    cam = points3d @ rotation.T + translation
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(cam[:, :2] / z[:, None] - bearings, axis=1)
+    return (z > 0) & (err < threshold)
+
+
+def lo_ransac(points3d: np.ndarray, bearings: np.ndarray, threshold: float, loss_scale: float,
+              conf: PnPConfig) -> tuple[Rigid3d, np.ndarray] | None:
+    """LO-RANSAC with OpenCV's P3P / AP3P minimal solver, on bearings (K = I).
+
+    Each sample of three matches gives up to four poses (``cv2.solveP3P``); a pose with more
+    inliers than the best so far is locally optimised (:func:`local_optimization`: inliers
+    re-selected, robust Cauchy fit, repeated) before it is compared, as in COLMAP's LO-RANSAC,
+    so the winner is the best *refined* hypothesis rather than the best raw sample. Sampling is
+    seeded (``conf.seed``) and stops at ``conf.confidence`` or ``conf.iterations``.
+    """
+    n = len(points3d)
+    flags = {"ap3p": cv2.SOLVEPNP_AP3P, "p3p": cv2.SOLVEPNP_P3P}[conf.method]
+    rng = np.random.default_rng(conf.seed)
+    best: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # rvec, tvec, inliers
+    best_count, required, iteration = 0, conf.iterations, 0
+    while iteration < min(required, conf.iterations):
+        iteration += 1
+        sample = rng.choice(n, 3, replace=False)
+        count, rvecs, tvecs = cv2.solveP3P(points3d[sample], bearings[sample], np.eye(3), None,
+                                           flags=flags)
+        for rvec, tvec in zip(rvecs[:count], tvecs[:count], strict=True):
+            rotation = cv2.Rodrigues(rvec)[0]
+            mask = _inliers(points3d, bearings, rotation, tvec.ravel(), threshold)
+            if mask.sum() <= best_count or mask.sum() < MIN_MATCHES:
+                continue
+            r, t, mask = local_optimization(points3d, bearings, rvec.ravel(), tvec.ravel(),
+                                            threshold, loss_scale, conf.lo_iterations, mask)
+            if mask.sum() > best_count:
+                best, best_count = (r, t, mask), int(mask.sum())
+                ratio = best_count / n
+                miss = 1.0 - ratio**3
+                required = (int(np.ceil(np.log(1 - conf.confidence) / np.log(miss)))
+                            if 0 < miss < 1 else iteration)
+    if best is None:
+        return None
+    rvec, tvec, mask = best
+    return Rigid3d(cv2.Rodrigues(np.asarray(rvec, np.float64))[0], np.asarray(tvec).ravel()), mask
 
 
 def _residuals(params: np.ndarray, points3d: np.ndarray, bearings: np.ndarray) -> np.ndarray:

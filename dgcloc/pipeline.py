@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -160,8 +160,12 @@ def localize_all(
                           np.int64)
             inlier_points = np.unique(points[result.inlier_mask])
             support = support_images(inlier_points, smap.track_offsets, smap.track_image, db)
+            rest = ~result.inlier_mask
+            rival = estimate_pose(name, keypoints[rest], smap.xyz[points[rest]], queries[name],
+                                  replace(conf, local_optimization=False))
             result.verification = verify_pose(keypoints, result.inlier_mask,
-                                              features.image_size, support, verify.grid)
+                                              features.image_size, support, verify.grid,
+                                              rival.num_inliers)
         results.append(result.verified(verify))
     inputs = {"features": features_prov.fingerprint, "map": smap.provenance.fingerprint,
               "matches": matches_prov.fingerprint}

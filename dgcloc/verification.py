@@ -9,7 +9,12 @@ A pose is accepted only when its support looks like that of a real match set:
 * ``coverage`` — the fraction of the cells of a grid over the query image that hold an
   inlier keypoint: a correct pose is supported across the image, a chance one by a cluster;
 * ``support_images`` — how many retrieved database images see at least
-  ``SUPPORT_MIN_POINTS`` inlier points: independent views that agree on the pose.
+  ``SUPPORT_MIN_POINTS`` inlier points: independent views that agree on the pose (with
+  merge-after-match every retrieved image usually does, so the default does not test it);
+* ``rival_inliers`` — the inliers of the best *other* pose: RANSAC run again on the matches
+  that are not inliers of the first. A chance pose has a rival about as strong as itself (the
+  outliers hold many such poses); a real one stands out. ``rival_ratio`` =
+  rival_inliers / num_inliers.
 
 The default thresholds were chosen on the localization benchmark's validation scenes only
 (docs/localization_benchmark.md).
@@ -35,6 +40,7 @@ class VerifyConfig:
     min_inlier_ratio: float = bounded(0.0, UNIT_INTERVAL, "--min-inlier-ratio")
     min_coverage: float = bounded(0.05, UNIT_INTERVAL, "--min-coverage")
     min_support_images: int = bounded(1, COUNT, "--min-support-images")
+    max_rival_ratio: float = bounded(1.0, UNIT_INTERVAL, "--max-rival-ratio")
     grid: int = bounded(8, COUNT)
 
     def __post_init__(self) -> None:
@@ -49,6 +55,11 @@ class Verification:
     inlier_ratio: float
     coverage: float
     support_images: int
+    rival_inliers: int = 0
+
+    @property
+    def rival_ratio(self) -> float:
+        return self.rival_inliers / max(self.num_inliers, 1)
 
     def failures(self, conf: VerifyConfig) -> list[str]:
         """Why the pose fails ``conf`` (empty: accepted)."""
@@ -58,8 +69,12 @@ class Verification:
             (self.coverage, conf.min_coverage, "image coverage", ".2f"),
             (self.support_images, conf.min_support_images, "supporting db images", "d"),
         )
-        return [f"{name} {value:{fmt}} < {low:{fmt}}" for value, low, name, fmt in tests
-                if value < low]
+        reasons = [f"{name} {value:{fmt}} < {low:{fmt}}" for value, low, name, fmt in tests
+                   if value < low]
+        if self.rival_ratio > conf.max_rival_ratio:
+            reasons.append(f"a rival pose has {self.rival_inliers} inliers "
+                           f"({self.rival_ratio:.2f} > {conf.max_rival_ratio:.2f} of this one's)")
+        return reasons
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -90,7 +105,7 @@ def support_images(inlier_points: np.ndarray, track_offsets: np.ndarray,
 
 
 def verify(keypoints: np.ndarray, inlier_mask: np.ndarray, image_size: tuple[int, int],
-           num_support_images: int, grid: int = 8) -> Verification:
+           num_support_images: int, grid: int = 8, rival_inliers: int = 0) -> Verification:
     """The :class:`Verification` of a pose from its matched keypoints and inlier mask."""
     n = len(inlier_mask)
     inliers = int(np.sum(inlier_mask))
@@ -99,4 +114,5 @@ def verify(keypoints: np.ndarray, inlier_mask: np.ndarray, image_size: tuple[int
         inlier_ratio=inliers / n if n else 0.0,
         coverage=coverage(np.asarray(keypoints)[np.asarray(inlier_mask, bool)], image_size, grid),
         support_images=num_support_images,
+        rival_inliers=rival_inliers,
     )
