@@ -304,12 +304,17 @@ def localize(
                           "--no-verify writes every estimated pose, hloc-style."),
     ] = True,
     min_inliers: Annotated[
-        int | None, typer.Option(help="Verification: fewest PnP inliers (default: 20).")
+        int | None, typer.Option(help="Verification: fewest PnP inliers (default: 60).")
     ] = None,
     min_coverage: Annotated[
         float | None,
         typer.Option(help="Verification: least fraction of an 8x8 image grid holding an "
-                          "inlier (default: 0.05)."),
+                          "inlier (default: 0.2)."),
+    ] = None,
+    max_rival_ratio: Annotated[
+        float | None,
+        typer.Option(help="Verification: largest inlier ratio of the best other pose to this "
+                          "one (default: 0.5)."),
     ] = None,
     units: Annotated[str, typer.Option(help="Units of the scene, for reports.")] = "scene units",
 ):
@@ -322,7 +327,7 @@ def localize(
     overrides = {"solver": solver, "method": method, "max_error_px": max_error_px,
                  "iterations": iterations, "confidence": confidence, "seed": seed}
     options = _matcher_options(matcher, weights, merge, match_threshold, bf16)
-    verify_conf = _verify(verify, min_inliers, min_coverage)
+    verify_conf = _verify(verify, min_inliers, min_coverage, max_rival_ratio)
     if topk is not None:
         from .options import COUNT, check_number
 
@@ -369,14 +374,15 @@ def localize(
     console.print(f"report: {out.report}")
 
 
-def _verify(enabled: bool, min_inliers: int | None, min_coverage: float | None):
+def _verify(enabled: bool, min_inliers: int | None, min_coverage: float | None,
+            max_rival_ratio: float | None):
     from .verification import VerifyConfig
 
-    given = {k: v for k, v in (("min_inliers", min_inliers), ("min_coverage", min_coverage))
-             if v is not None}
+    given = {k: v for k, v in (("min_inliers", min_inliers), ("min_coverage", min_coverage),
+                               ("max_rival_ratio", max_rival_ratio)) if v is not None}
     if given and not enabled:
-        raise DgclocError("--min-inliers / --min-coverage are verification thresholds; "
-                          "they cannot be given with --no-verify")
+        raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio are "
+                          "verification thresholds; they cannot be given with --no-verify")
     return VerifyConfig(enabled=enabled, **given)
 
 

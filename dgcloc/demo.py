@@ -24,14 +24,21 @@ from .io.atomic import atomic_path, write_text_atomic
 from .io.features import features_provenance, open_h5, read_features, read_features_many
 from .io.matches import write_query_matches
 from .io.text import write_pairs
-from .localize import PnPConfig, estimate_pose
-from .match import match_query, points_by_id, query_view
+from .localize import PnPConfig
+from .match import match_query, point_index_by_id, query_view
 from .match import provenance as match_provenance
 from .pairs import retrieval_pairs
-from .pipeline import RunConfig, holdout_queries, run_facts, write_pose_outputs
+from .pipeline import (
+    RunConfig,
+    holdout_queries,
+    localize_query,
+    run_facts,
+    write_pose_outputs,
+)
 from .provenance import Provenance, write_h5
 from .report import comparison_table, print_report, write_report
 from .sfm import reconstruct
+from .verification import VerifyConfig
 
 DEMO_IMAGES = Path(__file__).parent / "data" / "sacre_coeur"
 UNITS = "SfM units"
@@ -95,9 +102,10 @@ def main(
     feats = read_features_many(feature_path, names)
     centers = np.array([camera_center(p) for p in gt.values()])
     scale = scene_scale(centers)
-    pnp = PnPConfig()
+    pnp, verify = PnPConfig(), VerifyConfig()
     outputs: dict[str, Path] = {}
     evaluations = {}
+    refused: dict[str, int] = {}
     for rank, matcher_name in enumerate(matchers_to_run):
         matcher = matchers.create(matcher_name, **(matcher_options or {}).get(matcher_name, {}))
         # The first matcher's files go to the work directory itself (poses.txt, report.json),
@@ -122,20 +130,20 @@ def main(
                 t_match += time.perf_counter() - t
                 t = time.perf_counter()
                 keypoints = read_features(feature_path, name, with_descriptors=False).keypoints
-                results.append(estimate_pose(
-                    name, keypoints[m.keypoint_index], points_by_id(full_map, m.point3D_id),
-                    cameras[name], pnp,
-                ))
+                results.append(localize_query(
+                    name, keypoints[m.keypoint_index], point_index_by_id(loo_map, m.point3D_id),
+                    loo_map, m.db_images, cameras[name], feats[name].image_size, pnp, verify))
                 t_loc += time.perf_counter() - t
         poses_path, _ = write_pose_outputs(
             sub / "poses.txt", results, pnp, cameras,
             {"features": features_prov.fingerprint, "map": full_map.provenance.fingerprint,
-             "matches": prov.fingerprint})
+             "matches": prov.fingerprint}, verify)
         stage_times = {**timings, "match": t_match, "localize": t_loc}
         evaluation = evaluate_poses(
             {r.name: r.cam_from_world for r in results}, gt, names, DEFAULT_THRESHOLDS
         )
         evaluations[matcher_name] = evaluation
+        refused[matcher_name] = sum((r.failure or "").startswith("rejected") for r in results)
         extra = run_facts(full_map, workdir / "map.h5", results, RunConfig(matcher_name, topk=topk))
         extra["protocol"] = "leave-one-out on the bundled Sacré-Cœur photos"
         extra["scene_scale"] = scale
@@ -158,16 +166,22 @@ def main(
                       "failures count as ∞)")
         for name, ev in evaluations.items():
             console.print(
-                f"  {name:10s} localized {ev.hloc.n_localized}/{ev.hloc.n_queries}, median "
+                f"  {name:10s} localized {ev.hloc.n_localized}/{ev.hloc.n_queries} "
+                f"({refused[name]} weak poses refused by verification), median "
                 f"{ev.hloc.median_translation:.4g} {UNITS} / {ev.hloc.median_rotation_deg:.3g}°, "
                 f"recall {100 * ev.hloc.recall[ev.thresholds[1]]:.0f} % at "
                 f"{ev.thresholds[1].label(UNITS)}")
+        console.print(
+            "  These ten tourist photos are the hard, wide-baseline case. On sequence-style "
+            "captures (docs/localization_benchmark.md) the shipped DGC-GNN localizes most "
+            "queries, and verification keeps its wrong poses out.")
         outputs["comparison"] = workdir / "comparison.md"
     console.print(f"[bold green]outputs[/] in {workdir.resolve()}:")
     for key, path in outputs.items():
         console.print(f"  {key:20s} {path}")
     (workdir / "demo_summary.json").write_text(json.dumps(
         {k: {"n_localized": e.hloc.n_localized, "n_queries": e.hloc.n_queries,
+             "n_refused": refused[k],
              "median_center_error": e.hloc.median_translation,
              "median_rotation_deg": e.hloc.median_rotation_deg} for k, e in evaluations.items()},
         indent=2))

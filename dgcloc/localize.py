@@ -200,8 +200,11 @@ def lo_ransac(points3d: np.ndarray, bearings: np.ndarray, threshold: float, loss
     while iteration < min(required, conf.iterations):
         iteration += 1
         sample = rng.choice(n, 3, replace=False)
-        count, rvecs, tvecs = cv2.solveP3P(points3d[sample], bearings[sample], np.eye(3), None,
-                                           flags=flags)
+        try:
+            count, rvecs, tvecs = cv2.solveP3P(points3d[sample], bearings[sample], np.eye(3),
+                                               None, flags=flags)
+        except cv2.error:  # a degenerate sample (repeated or collinear points)
+            continue
         for rvec, tvec in zip(rvecs[:count], tvecs[:count], strict=True):
             rotation = cv2.Rodrigues(rvec)[0]
             mask = _inliers(points3d, bearings, rotation, tvec.ravel(), threshold)

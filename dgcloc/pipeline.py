@@ -153,23 +153,42 @@ def localize_all(
             raise DgclocError(f"query {name!r}: matches refer to keypoints the features file "
                               "does not have", matches_path)
         points = match_stage.point_index_by_id(smap, m.point3D_id)
-        keypoints = features.keypoints[m.keypoint_index]
-        result = estimate_pose(name, keypoints, smap.xyz[points], queries[name], conf)
-        if result.success:
-            db = np.array([smap.image_index(d) for d in m.db_images if d in smap.image_names],
-                          np.int64)
-            inlier_points = np.unique(points[result.inlier_mask])
-            support = support_images(inlier_points, smap.track_offsets, smap.track_image, db)
-            rest = ~result.inlier_mask
-            rival = estimate_pose(name, keypoints[rest], smap.xyz[points[rest]], queries[name],
-                                  replace(conf, local_optimization=False))
-            result.verification = verify_pose(keypoints, result.inlier_mask,
-                                              features.image_size, support, verify.grid,
-                                              rival.num_inliers)
-        results.append(result.verified(verify))
+        result = localize_query(name, features.keypoints[m.keypoint_index], points, smap,
+                                m.db_images, queries[name], features.image_size, conf, verify)
+        results.append(result)
     inputs = {"features": features_prov.fingerprint, "map": smap.provenance.fingerprint,
               "matches": matches_prov.fingerprint}
     return results, inputs
+
+
+def localize_query(
+    name: str,
+    keypoints: np.ndarray,
+    points: np.ndarray,
+    smap: SceneMap,
+    db_images: Sequence[str],
+    camera: Camera,
+    image_size: tuple[int, int],
+    conf: PnPConfig,
+    verify: VerifyConfig,
+) -> PoseResult:
+    """PnP on one query's matches (keypoints ↔ map point indices), then verification.
+
+    The verification is always recorded; the pose is refused only when ``verify.enabled``.
+    """
+    result = estimate_pose(name, keypoints, smap.xyz[points], camera, conf)
+    if not result.success:
+        return result
+    known = set(smap.image_names)
+    db = np.array([smap.image_index(d) for d in db_images if d in known], np.int64)
+    inlier_points = np.unique(points[result.inlier_mask])
+    support = support_images(inlier_points, smap.track_offsets, smap.track_image, db)
+    rest = ~result.inlier_mask
+    rival = estimate_pose(name, keypoints[rest], smap.xyz[points[rest]], camera,
+                          replace(conf, local_optimization=False))
+    result.verification = verify_pose(keypoints, result.inlier_mask, image_size, support,
+                                      verify.grid, rival.num_inliers)
+    return result.verified(verify)
 
 
 def log_path_for(poses_path: Path) -> Path:

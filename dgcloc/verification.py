@@ -36,11 +36,13 @@ class VerifyConfig:
     """Acceptance thresholds; ``enabled=False`` accepts every estimated pose (hloc-style)."""
 
     enabled: bool = True
-    min_inliers: int = bounded(20, COUNT, "--min-inliers")
+    # Chosen on the validation scenes as the loosest rule of a grid that accepted no wrong
+    # pose of any matcher and solver (pipelines/localization_benchmark/tune_verification.py).
+    min_inliers: int = bounded(60, COUNT, "--min-inliers")
     min_inlier_ratio: float = bounded(0.0, UNIT_INTERVAL, "--min-inlier-ratio")
-    min_coverage: float = bounded(0.05, UNIT_INTERVAL, "--min-coverage")
+    min_coverage: float = bounded(0.2, UNIT_INTERVAL, "--min-coverage")
     min_support_images: int = bounded(1, COUNT, "--min-support-images")
-    max_rival_ratio: float = bounded(1.0, UNIT_INTERVAL, "--max-rival-ratio")
+    max_rival_ratio: float = bounded(0.5, UNIT_INTERVAL, "--max-rival-ratio")
     grid: int = bounded(8, COUNT)
 
     def __post_init__(self) -> None:

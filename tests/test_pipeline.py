@@ -10,15 +10,21 @@ from conftest import shared_path
 
 from dgcloc import demo
 from dgcloc.io.text import read_poses
-from dgcloc.pipeline import run
+from dgcloc.pipeline import RunConfig, run
 from dgcloc.scenes_report import write_scenes_report
+from dgcloc.verification import VerifyConfig
+
+# 01.jpg's SIFT pose (18 inliers, 4 % of the scene depth off) is refused by the default
+# verification; these tests are about the stages, so they accept every estimated pose.
+EVERY_POSE = RunConfig(verify=VerifyConfig(enabled=False))
 
 
 @pytest.mark.slow
 def test_generic_scene_holdout_run_and_stage_reuse(tmp_path):
     root = shared_path("data", "real", "maupertuis_colmap_kapture")
     work = tmp_path / "work"
-    out = run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False)
+    out = run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False,
+              conf=EVERY_POSE)
     poses = read_poses(out.poses)
     assert list(poses) == ["01.jpg"]
     report = json.loads(out.report.read_text())
@@ -28,7 +34,7 @@ def test_generic_scene_holdout_run_and_stage_reuse(tmp_path):
         assert (work / name).exists()
     stamp = (work / "matches-sift-nn.h5").stat().st_mtime_ns
     again = run(work, root / "images", root / "reconstruction", holdout=["01.jpg"],
-                progress=False)
+                progress=False, conf=EVERY_POSE)
     assert (work / "matches-sift-nn.h5").stat().st_mtime_ns == stamp  # reused
     np.testing.assert_array_equal(read_poses(again.poses)["01.jpg"].rotation,
                                   poses["01.jpg"].rotation)  # seeded: identical
@@ -36,9 +42,10 @@ def test_generic_scene_holdout_run_and_stage_reuse(tmp_path):
     given = tmp_path / "pairs.txt"
     given.write_text("01.jpg 03.jpg\n")
     run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], pairs=given,
-        progress=False)
+        progress=False, conf=EVERY_POSE)
     assert (work / "pairs-query.txt").read_text() == "01.jpg 03.jpg"
-    run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False)
+    run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False,
+        conf=EVERY_POSE)
     assert len((work / "pairs-query.txt").read_text().split("\n")) == 3
 
     # The across-scenes report opens with the comparison table and embeds its pictures.

@@ -68,7 +68,7 @@ def run(tmp_path_factory) -> Run:
     good, other = root / "good", root / "other"
     other.mkdir()
     proc = dgcloc("localize", "--images", images, "--sfm", model, "--holdout", QUERY,
-                  "--workdir", good)
+                  "--no-verify", "--workdir", good)  # 01.jpg's weak SIFT pose is kept
     assert proc.returncode == 0, proc.stderr
     cams, gt = holdout_queries(model, [QUERY])
     write_query_list(root / "queries.txt", cams)
@@ -110,7 +110,7 @@ def stage_localize(r: Run, **given) -> list:
     args = {"--matches": r.good / "matches-sift-nn.h5", "--queries": r.queries,
             "--features": r.good / "features.h5", "--map": r.good / "map.h5",
             "--workdir": r.good, **given}
-    return ["localize", *[v for kv in args.items() for v in kv]]
+    return ["localize", *[v for kv in args.items() for v in kv], "--no-verify"]
 
 
 def stage_match(r: Run, **given) -> list:
@@ -122,7 +122,7 @@ def stage_match(r: Run, **given) -> list:
 
 def whole(r: Run, *extra) -> list:
     return ["localize", "--images", r.images, "--sfm", r.model, "--holdout", QUERY,
-            "--workdir", r.good, *extra]
+            "--workdir", r.good, *extra]  # fails before any stage: verification is irrelevant
 
 
 def truncated_jpeg(tmp: Path) -> list:
@@ -238,6 +238,17 @@ CASES: list[Case] = [
     ("report --threshold -1,2",
      lambda r, t: ["report", "--poses", r.good / "poses.txt", "--gt", r.gt, "--output", t,
                    "--threshold", "-1,2"], 1, ("--threshold must be 'T,R' with positive",)),
+    ("benchmark of an unknown scene",
+     lambda r, t: ["benchmark", "localization", "--scene", "atlantis", "--output", t / "b"], 1,
+     ("unknown benchmark scene 'atlantis'",)),
+    ("benchmark --folds 0",
+     lambda r, t: ["benchmark", "localization", "--folds", 0, "--output", t / "b"], 1,
+     ("--folds must be an integer in [1, 5]",)),
+    ("localize --min-coverage 2", lambda r, t: whole(r, "--min-coverage", 2), 1,
+     ("--min-coverage must be in [0, 1]",)),
+    ("localize --no-verify --min-inliers 30",
+     lambda r, t: whole(r, "--no-verify", "--min-inliers", 30), 1,
+     ("cannot be given with --no-verify",)),
     ("report --pictures -1",
      lambda r, t: ["report", "--run", f"a={r.good}", "--output", t, "--pictures", -1], 1,
      ("--pictures must be",)),
@@ -372,11 +383,11 @@ def test_holdout_rerun_after_full_map_does_not_leak(run, tmp_path):
     assert dgcloc("extract", "--images", run.images, "--workdir", work).returncode == 0
     assert dgcloc("map", "--sfm", run.model, "--workdir", work).returncode == 0
     proc = dgcloc("localize", "--images", run.images, "--sfm", run.model, "--holdout", QUERY,
-                  "--topk", 5, "--workdir", work)
+                  "--topk", 5, "--no-verify", "--workdir", work)
     assert proc.returncode == 0, proc.stderr
     fresh = tmp_path / "fresh"
     assert dgcloc("localize", "--images", run.images, "--sfm", run.model, "--holdout", QUERY,
-                  "--topk", 5, "--workdir", fresh).returncode == 0
+                  "--topk", 5, "--no-verify", "--workdir", fresh).returncode == 0
     reused, new = read_poses(work / "poses.txt")[QUERY], read_poses(fresh / "poses.txt")[QUERY]
     np.testing.assert_allclose(reused.translation, new.translation, atol=1e-9)
     np.testing.assert_allclose(reused.rotation, new.rotation, atol=1e-9)
@@ -393,14 +404,14 @@ def test_stage_mode_names_outputs_after_the_matcher(run, tmp_path):
     shutil.copy(work / "matches-sift-nn.h5", work / "matches-other.h5")
     for matches in ("matches-sift-nn.h5", "matches-other.h5"):
         proc = dgcloc("localize", "--matches", work / matches, "--queries", run.queries,
-                      "--gt", run.gt, "--workdir", work)
+                      "--gt", run.gt, "--no-verify", "--workdir", work)
         assert proc.returncode == 0, proc.stderr
         assert "1 queries" not in proc.stdout
     for tag in ("sift-nn", "other"):
         assert (work / f"poses-{tag}.txt").exists() and (work / f"poses-{tag}_log.json").exists()
         assert (work / f"report-{tag}" / "report.json").exists()
     proc = dgcloc("localize", "--matches", work / "matches-other.h5", "--queries", run.queries,
-                  "--workdir", work, "--output", tmp_path / "mine.txt")
+                  "--no-verify", "--workdir", work, "--output", tmp_path / "mine.txt")
     assert proc.returncode == 0 and (tmp_path / "mine_log.json").exists()
     proc = dgcloc("report", "--poses", work / "poses-other.txt", "--gt", run.gt, "--log",
                   work / "poses-other_log.json", "--output", tmp_path / "rep")
@@ -425,9 +436,8 @@ def test_ctrl_c_prints_one_line(tmp_path):
 @pytest.mark.slow
 def test_sigkill_leftovers_are_cleaned_by_the_next_run(tmp_path):
     """A stage killed with SIGKILL leaves its temporary file; the next write removes it."""
-    import dgcloc
+    from dgcloc.demo import DEMO_IMAGES as images
 
-    images = Path(dgcloc.__file__).parent / "data" / "sacre_coeur"
     output = tmp_path / "features.h5"
     proc = subprocess.Popen([sys.executable, "-m", "dgcloc.cli", "extract", "--images",
                              str(images), "--output", str(output)],
