@@ -11,18 +11,25 @@ from rich.console import Console
 
 from .benchmark import THRESHOLDS, QueryRecord, RunRecord, accepted, summarize, within
 from .io.atomic import atomic_path, write_text_atomic
-from .verification import VerifyConfig
+from .verification import VerifyConfig, default_for
 
-RULES = {"verified (default)": VerifyConfig(), "every pose": VerifyConfig(enabled=False)}
+# Each run's matcher default (None) and no verification.
+RULES: dict[str, VerifyConfig | None] = {"verified (default)": None,
+                                         "every pose": VerifyConfig(enabled=False)}
 
 
-def pooled(runs: Sequence[RunRecord], verify: VerifyConfig) -> dict:
-    """One summary over the queries of several scenes (errors are relative to each depth)."""
+def rule_for(matcher: str, rule: VerifyConfig | None) -> VerifyConfig:
+    return default_for(matcher) if rule is None else rule
+
+
+def pooled(runs: Sequence[RunRecord], verify: VerifyConfig | None) -> dict:
+    """One summary over the queries of several scenes (errors are relative to each depth);
+    ``verify`` None = the matcher's default rule."""
     queries = [q for r in runs for q in r.queries]
     merged = RunRecord("+".join(r.scene for r in runs), runs[0].split if runs else "",
                        runs[0].matcher if runs else "", runs[0].solver if runs else "", 1.0,
                        queries)
-    return summarize(merged, verify)
+    return summarize(merged, rule_for(merged.matcher, verify))
 
 
 def _pct(x: float) -> str:
@@ -66,7 +73,7 @@ def tables(records: Sequence[RunRecord]) -> str:
             out.append(f"### {matcher}, {solver}: {label}\n\n{HEADER}")
             for r in records:
                 if (r.matcher, r.solver) == (matcher, solver):
-                    out.append(_row(summarize(r, rule)))
+                    out.append(_row(summarize(r, rule_for(r.matcher, rule))))
             out.append("")
     return "\n".join(out)
 
@@ -86,8 +93,8 @@ def plot(records: Sequence[RunRecord], path: Path) -> None:
                                      for q in r.queries]
             if not qs:
                 continue
-            errors = np.sort([100 * q.translation_rel if accepted(q, rule) else np.inf
-                              for q in qs])
+            errors = np.sort([100 * q.translation_rel
+                              if accepted(q, rule_for(matcher, rule)) else np.inf for q in qs])
             ax.step(errors, np.arange(1, len(errors) + 1) / len(errors), where="post",
                     label=f"{matcher}, {solver}")
             drawn = True
@@ -115,7 +122,7 @@ def write_report(records: Sequence[RunRecord], output: Path,
     text = "# Localization benchmark\n\n" + tables(records)
     write_text_atomic(md, text)
     plot(records, output / "benchmark.png")
-    summary = [{**summarize(r, rule), "output": label} for r in records
+    summary = [{**summarize(r, rule_for(r.matcher, rule)), "output": label} for r in records
                for label, rule in RULES.items()]
     write_text_atomic(output / "summary.json", json.dumps(summary, indent=1, default=str))
     if console is not None:

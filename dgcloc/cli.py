@@ -304,17 +304,19 @@ def localize(
                           "--no-verify writes every estimated pose, hloc-style."),
     ] = True,
     min_inliers: Annotated[
-        int | None, typer.Option(help="Verification: fewest PnP inliers (default: 60).")
+        int | None,
+        typer.Option(help="Verification: fewest PnP inliers (default: 60 for dgcgnn, 4 for "
+                          "sift-nn).")
     ] = None,
     min_coverage: Annotated[
         float | None,
         typer.Option(help="Verification: least fraction of an 8x8 image grid holding an "
-                          "inlier (default: 0.2)."),
+                          "inlier (default: 0.2 for dgcgnn, 0 for sift-nn)."),
     ] = None,
     max_rival_ratio: Annotated[
         float | None,
         typer.Option(help="Verification: largest inlier ratio of the best other pose to this "
-                          "one (default: 0.5)."),
+                          "one (default: 0.5 for dgcgnn, 1 for sift-nn)."),
     ] = None,
     units: Annotated[str, typer.Option(help="Units of the scene, for reports.")] = "scene units",
 ):
@@ -327,7 +329,7 @@ def localize(
     overrides = {"solver": solver, "method": method, "max_error_px": max_error_px,
                  "iterations": iterations, "confidence": confidence, "seed": seed}
     options = _matcher_options(matcher, weights, merge, match_threshold, bf16)
-    verify_conf = _verify(verify, min_inliers, min_coverage, max_rival_ratio)
+    verify_conf = _verify(matcher, verify, min_inliers, min_coverage, max_rival_ratio)
     if topk is not None:
         from .options import COUNT, check_number
 
@@ -374,16 +376,19 @@ def localize(
     console.print(f"report: {out.report}")
 
 
-def _verify(enabled: bool, min_inliers: int | None, min_coverage: float | None,
+def _verify(matcher: str, enabled: bool, min_inliers: int | None, min_coverage: float | None,
             max_rival_ratio: float | None):
-    from .verification import VerifyConfig
+    """The matcher's verification rule with the thresholds the user gave."""
+    from dataclasses import replace
+
+    from .verification import default_for
 
     given = {k: v for k, v in (("min_inliers", min_inliers), ("min_coverage", min_coverage),
                                ("max_rival_ratio", max_rival_ratio)) if v is not None}
     if given and not enabled:
         raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio are "
                           "verification thresholds; they cannot be given with --no-verify")
-    return VerifyConfig(enabled=enabled, **given)
+    return replace(default_for(matcher), enabled=enabled, **given)
 
 
 def _pnp(preset: str, overrides: dict):

@@ -38,7 +38,7 @@ from .pipeline import (
 from .provenance import Provenance, write_h5
 from .report import comparison_table, print_report, write_report
 from .sfm import reconstruct
-from .verification import VerifyConfig
+from .verification import default_for
 
 DEMO_IMAGES = Path(__file__).parent / "data" / "sacre_coeur"
 UNITS = "SfM units"
@@ -102,7 +102,7 @@ def main(
     feats = read_features_many(feature_path, names)
     centers = np.array([camera_center(p) for p in gt.values()])
     scale = scene_scale(centers)
-    pnp, verify = PnPConfig(), VerifyConfig()
+    pnp = PnPConfig()
     outputs: dict[str, Path] = {}
     evaluations = {}
     refused: dict[str, int] = {}
@@ -115,6 +115,7 @@ def main(
         t_match = t_loc = 0.0
         results = []
         matches_path = sub / f"matches-{matcher_name}.h5"
+        verify = default_for(matcher_name)
         lists = {name: retrieval[name][:topk] for name in names}
         # Each query is matched against the map without it (leave-one-out).
         base = match_provenance(features_prov, full_map, lists, matcher, topk, cameras)
@@ -172,9 +173,11 @@ def main(
                 f"recall {100 * ev.hloc.recall[ev.thresholds[1]]:.0f} % at "
                 f"{ev.thresholds[1].label(UNITS)}")
         console.print(
-            "  These ten tourist photos are the hard, wide-baseline case. On sequence-style "
-            "captures (docs/localization_benchmark.md) the shipped DGC-GNN localizes most "
-            "queries, and verification keeps its wrong poses out.")
+            "  These ten tourist photos are the hard, wide-baseline case. The benchmark of ten "
+            "real captures (docs/localization_benchmark.md) shows where the shipped DGC-GNN "
+            "localizes (about half of the validation queries: indoor objects, an aerial set) "
+            "and where it does not; verification refuses its wrong poses instead of "
+            "reporting them.")
         outputs["comparison"] = workdir / "comparison.md"
     console.print(f"[bold green]outputs[/] in {workdir.resolve()}:")
     for key, path in outputs.items():

@@ -41,7 +41,7 @@ from .pairs import retrieval_pairs
 from .provenance import Provenance, file_digest, fingerprint, read_h5_file, require_input
 from .report import print_report, write_report
 from .scene_map import SceneMap
-from .verification import VerifyConfig, support_images
+from .verification import VerifyConfig, default_for, support_images
 from .verification import verify as verify_pose
 
 STAGES_FILE = "stages.json"
@@ -54,7 +54,7 @@ class RunConfig:
     topk: int = bounded(10, COUNT)
     max_keypoints: int = bounded(1024, COUNT)
     pnp: PnPConfig = field(default_factory=PnPConfig)
-    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    verify: VerifyConfig | None = None  # None: the matcher's rule (verification.DEFAULTS)
     units: str = "scene units"
 
     def __post_init__(self) -> None:
@@ -129,9 +129,9 @@ def localize_all(
     The matches file must have been made from these features and this map, and with the
     same query cameras: anything else would give confident poses from mismatched data.
     """
-    verify = verify or VerifyConfig()
     features_prov, smap = match_stage.load_inputs(feature_path, map_path)
     matches_prov = read_h5_file(matches_path, "match")
+    verify = verify or default_for(matches_prov.settings.get("matcher", {}).get("name", ""))
     require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
     where = map_path if not isinstance(map_path, SceneMap) else Path("map.h5")
     require_input(matches_prov, matches_path, "map", smap.provenance, where)
@@ -377,10 +377,11 @@ def run_scene(
     timings["match"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    verify = conf.verify or default_for(conf.matcher)
     results, inputs = localize_all(feature_path, smap, matches_path, query_cams, conf.pnp,
-                                   progress, conf.verify)
+                                   progress, verify)
     poses_path, log_path = write_pose_outputs(workdir / "poses.txt", results, conf.pnp,
-                                              query_cams, inputs, conf.verify)
+                                              query_cams, inputs, verify)
     timings["localize"] = time.perf_counter() - t
 
     title = title or f"dgcloc localize ({conf.matcher}, top-{conf.topk})"

@@ -16,8 +16,10 @@ A pose is accepted only when its support looks like that of a real match set:
   outliers hold many such poses); a real one stands out. ``rival_ratio`` =
   rival_inliers / num_inliers.
 
-The default thresholds were chosen on the localization benchmark's validation scenes only
-(docs/localization_benchmark.md).
+The defaults depend on the matcher, because their wrong poses differ: DGC-GNN's come with
+dozens of consistent inliers, SIFT's with a handful. Each was chosen on the localization
+benchmark's validation scenes only, as the loosest rule of a grid that accepted no wrong pose of
+that matcher with either solver (:data:`DEFAULTS`, docs/localization_benchmark.md).
 """
 
 from __future__ import annotations
@@ -36,8 +38,7 @@ class VerifyConfig:
     """Acceptance thresholds; ``enabled=False`` accepts every estimated pose (hloc-style)."""
 
     enabled: bool = True
-    # Chosen on the validation scenes as the loosest rule of a grid that accepted no wrong
-    # pose of any matcher and solver (pipelines/localization_benchmark/tune_verification.py).
+    # The class defaults are DGC-GNN's rule (and any other matcher's): see DEFAULTS.
     min_inliers: int = bounded(60, COUNT, "--min-inliers")
     min_inlier_ratio: float = bounded(0.0, UNIT_INTERVAL, "--min-inlier-ratio")
     min_coverage: float = bounded(0.2, UNIT_INTERVAL, "--min-coverage")
@@ -47,6 +48,20 @@ class VerifyConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+# Per matcher: the loosest grid rule with no wrong pose accepted on the validation scenes
+# (pipelines/localization_benchmark/tune_verification.py). SIFT accepted no wrong pose there at
+# all, so its rule is the grid's loosest: PnP's own four inliers.
+DEFAULTS: dict[str, VerifyConfig] = {
+    "dgcgnn": VerifyConfig(min_inliers=60, min_coverage=0.2, max_rival_ratio=0.5),
+    "sift-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=1.0),
+}
+
+
+def default_for(matcher: str) -> VerifyConfig:
+    """The verification rule of a matcher (the strict DGC-GNN rule for one not tuned)."""
+    return DEFAULTS.get(matcher, VerifyConfig())
 
 
 @dataclass(frozen=True)
