@@ -89,3 +89,26 @@ def test_dgcgnn_matcher_needs_weights():
         pytest.skip("default weights are shipped")
     with pytest.raises(DgclocError, match="no default DGC-GNN weights"):
         matchers.create("dgcgnn")
+
+
+def test_sift_run_imports_no_torch(tmp_path):
+    """Creating the SIFT matcher, and a whole `dgcloc localize --matcher sift-nn` run, never
+    import torch (DGC-GNN's dependency, 2.5 s of start-up)."""
+    import subprocess
+    import sys
+
+    from conftest import shared_path
+
+    create = subprocess.run([sys.executable, "-c", (
+        "import sys; from dgcloc import matchers; matchers.create('sift-nn'); "
+        "assert 'torch' not in sys.modules, 'torch imported'")], capture_output=True, text=True)
+    assert create.returncode == 0, create.stderr
+    scene = shared_path("data", "real", "maupertuis_colmap_kapture")
+    run = subprocess.run([sys.executable, "-c", (
+        "import sys; from dgcloc.cli import app; "
+        f"app(['localize', '--images', '{scene / 'images'}', '--sfm', "
+        f"'{scene / 'reconstruction'}', '--holdout', '01.jpg', '--workdir', '{tmp_path}'], "
+        "standalone_mode=False); assert 'torch' not in sys.modules, 'torch imported'")],
+        capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert (tmp_path / "poses.txt").exists()

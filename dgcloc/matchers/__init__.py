@@ -1,16 +1,20 @@
 """2D-3D matchers, selected by name (``dgcloc match --matcher NAME``).
 
 A matcher turns one query and its retrieved database images into 2D-3D correspondences.
-New matchers register themselves with :func:`register`.
+New matchers register themselves with :func:`register`. The built-in ones are imported only
+when asked for by name, so a ``sift-nn`` run never imports torch (DGC-GNN's dependency).
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 
 from .base import DatabaseView, Matcher, Matches2D3D, QueryView, merge_matches
 
 _REGISTRY: dict[str, Callable[..., Matcher]] = {}
+# Built-in matcher name -> the module that registers it.
+_BUILTIN = {"sift-nn": "dgcloc.matchers.sift_nn", "dgcgnn": "dgcloc.matchers.dgcgnn"}
 
 
 def register(name: str):
@@ -22,21 +26,17 @@ def register(name: str):
 
 
 def available() -> list[str]:
-    _load_builtin()
-    return sorted(_REGISTRY)
+    return sorted(set(_REGISTRY) | set(_BUILTIN))
 
 
 def create(name: str, **options) -> Matcher:
     from ..errors import DgclocError
 
-    _load_builtin()
+    if name not in _REGISTRY and name in _BUILTIN:
+        importlib.import_module(_BUILTIN[name])
     if name not in _REGISTRY:
         raise DgclocError(f"unknown matcher {name!r}; available: {', '.join(available())}")
     return _REGISTRY[name](**options)
-
-
-def _load_builtin() -> None:
-    from . import dgcgnn, sift_nn  # noqa: F401
 
 
 __all__ = [

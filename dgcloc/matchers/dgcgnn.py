@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import torch
 
 from ..errors import DgclocError
 from ..options import COUNT, NON_NEGATIVE_INT, UNIT_INTERVAL, bounded, check_fields
@@ -97,8 +96,15 @@ class DGCGNNMatcher:
         return [DatabaseView("+".join(d.name for d in database), points[first],
                              stack["bearings"][first], stack["colors"][first], None)]
 
-    @torch.inference_mode()
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
+        import torch  # here, so that importing the matcher's config needs no torch
+
+        with torch.inference_mode():
+            return self._match(query, database)
+
+    def _match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
+        import torch
+
         rng = np.random.default_rng(self.conf.seed)
         sets = self._pool(database) if self.conf.merge == "before" else list(database)
         if len(query.keypoints) == 0:
