@@ -80,13 +80,14 @@ def test_dgcgnn_matcher_batched_equals_per_image(tmp_path, rng):
     assert len(pooled) > 0 and set(pooled.point_index.tolist()) <= all_points
 
 
-def test_dgcgnn_matcher_needs_weights():
+def test_dgcgnn_matcher_needs_weights(tmp_path, monkeypatch):
+    """Without shipped weights (a build that lacks them) the matcher says so in one line."""
     import pytest
 
-    from dgcloc import DEFAULT_WEIGHTS, DgclocError
+    import dgcloc
+    from dgcloc import DgclocError
 
-    if DEFAULT_WEIGHTS.exists():
-        pytest.skip("default weights are shipped")
+    monkeypatch.setattr(dgcloc, "DEFAULT_WEIGHTS", tmp_path / "missing.pt")
     with pytest.raises(DgclocError, match="no default DGC-GNN weights"):
         matchers.create("dgcgnn")
 
