@@ -158,6 +158,19 @@ class Camera:
             if self.params[i] <= 0:
                 raise ValueError(f"focal length {names[i]} must be > 0, got {self.params[i]:g}")
 
+    def to_tokens(self) -> list[str]:
+        """``MODEL WIDTH HEIGHT p1 p2 …``, the query-list syntax (``repr`` floats round-trip
+        exactly). The one writer of that line: query lists, ``map.h5``, sample caches."""
+        return [self.model, str(self.width), str(self.height), *map(repr, self.params)]
+
+    @classmethod
+    def from_tokens(cls, tokens: list[str] | tuple[str, ...]) -> Camera:
+        """The inverse of :meth:`to_tokens`; ``ValueError`` for a malformed camera."""
+        if len(tokens) < 3:
+            raise ValueError(f"expected 'MODEL WIDTH HEIGHT params...', got {' '.join(tokens)!r}")
+        model, width, height, *params = tokens
+        return cls(model, int(width), int(height), tuple(float(p) for p in params))
+
     @classmethod
     def from_pycolmap(cls, camera: pycolmap.Camera) -> Camera:
         return cls(camera.model.name, int(camera.width), int(camera.height), tuple(camera.params))

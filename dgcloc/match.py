@@ -126,7 +126,7 @@ def provenance(
         "match",
         {"pairs": fingerprint(pairs={q: list(d) for q, d in lists.items()}),
          "matcher": describe_matcher(matcher), "topk": topk,
-         "queries": {n: [c.model, c.width, c.height, *c.params] for n, c in queries.items()}},
+         "queries": {n: c.to_tokens() for n, c in queries.items()}},
         {"features": features.fingerprint, "map": scene_map.provenance.fingerprint},
     )
 

@@ -109,10 +109,6 @@ def holdout_queries(
     return cameras, poses
 
 
-def _camera_tokens(camera: Camera) -> list:
-    return json.loads(json.dumps([camera.model, camera.width, camera.height, *camera.params]))
-
-
 def localize_all(
     feature_path: Path,
     map_path: Path | SceneMap,
@@ -141,7 +137,7 @@ def localize_all(
     for name in track(list(queries), description="localize", disable=not progress):
         if name not in all_matches:
             raise DgclocError(f"query {name!r} is not in the matches file", matches_path)
-        if matched_cameras.get(name) != _camera_tokens(queries[name]):
+        if matched_cameras.get(name) != queries[name].to_tokens():
             raise DgclocError(
                 f"query {name!r} was matched with another camera ({matched_cameras.get(name)}) "
                 "than the query list gives: use the query list of the match step",

@@ -168,8 +168,7 @@ class SceneMap:
             img = fd.create_group("images")
             img["names"] = np.array(self.image_names, dtype=h5py.string_dtype())
             img["cameras"] = np.array(
-                [" ".join([c.model, str(c.width), str(c.height), *map(repr, c.params)])
-                 for c in self.cameras],
+                [" ".join(c.to_tokens()) for c in self.cameras],
                 dtype=h5py.string_dtype(),
             )
             img["cam_from_world_qvec"] = self.cam_from_world_q
@@ -192,10 +191,7 @@ class SceneMap:
             provenance = read_h5(fd, path, "map")
             try:
                 pts, img = fd["points3D"], fd["images"]
-                cameras = []
-                for line in img["cameras"].asstr()[()]:
-                    model, w, h, *params = line.split()
-                    cameras.append(Camera(model, int(w), int(h), tuple(map(float, params))))
+                cameras = [Camera.from_tokens(line.split()) for line in img["cameras"].asstr()[()]]
                 return cls(
                     point_ids=pts["ids"][()],
                     xyz=pts["xyz"][()],

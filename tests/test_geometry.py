@@ -119,3 +119,17 @@ def test_camera_round_trip_pycolmap():
     cam = Camera("OPENCV", 100, 80, (90, 91, 50, 40, 0.01, -0.02, 0.001, 0.002))
     assert Camera.from_pycolmap(cam.to_pycolmap()) == cam
     assert isinstance(cam.to_pycolmap(), pycolmap.Camera)
+
+
+def test_camera_tokens_round_trip_exactly():
+    """One writer and one reader of the ``MODEL W H params`` line (query lists, map.h5,
+    sample caches): repr floats come back bit-identical."""
+    import pytest
+
+    cam = Camera("SIMPLE_RADIAL", 1919, 1079, (1847.5312345678901, 959.5, 539.5, -0.0353))
+    assert cam.to_tokens()[:3] == ["SIMPLE_RADIAL", "1919", "1079"]
+    assert Camera.from_tokens(cam.to_tokens()) == cam
+    with pytest.raises(ValueError):
+        Camera.from_tokens(["PINHOLE", "100"])
+    with pytest.raises(ValueError):
+        Camera.from_tokens(["PINHOLE", "wide", "100", "1", "1", "50", "50"])

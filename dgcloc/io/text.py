@@ -215,8 +215,7 @@ def read_query_list(path: Path) -> dict[str, Camera]:
 
 def write_query_list(path: Path, queries: Mapping[str, Camera]) -> None:
     lines = [
-        " ".join([check_image_name(name, path), cam.model, str(cam.width), str(cam.height),
-                  *map(repr, cam.params)])
+        " ".join([check_image_name(name, path), *cam.to_tokens()])
         for name, cam in queries.items()
     ]
     write_text_atomic(path, "\n".join(lines) + "\n")

@@ -48,11 +48,6 @@ class SampleSource(Protocol):
     def describe(self) -> dict: ...
 
 
-def _camera_text(camera: Camera) -> str:
-    return " ".join([camera.model, str(camera.width), str(camera.height),
-                     *map(repr, camera.params)])
-
-
 def write_sample(group: h5py.Group, sample: MatchingSample, source_index: int = -1) -> None:
     for key in _ARRAYS:
         group.create_dataset(key, data=getattr(sample, key))
@@ -60,20 +55,19 @@ def write_sample(group: h5py.Group, sample: MatchingSample, source_index: int = 
         group.create_dataset(f"{key}_R", data=pose.rotation)
         group.create_dataset(f"{key}_t", data=pose.translation)
     group.attrs["name"] = sample.name
-    group.attrs["camera"] = _camera_text(sample.query_camera)
+    group.attrs["camera"] = " ".join(sample.query_camera.to_tokens())
     group.attrs["source_index"] = source_index
 
 
 def read_sample(group: h5py.Group, path: Path) -> MatchingSample:
     """One sample group; a malformed group raises :class:`DgclocError` naming the file."""
     try:
-        model, w, h, *params = str(group.attrs["camera"]).split()
         return MatchingSample(
             name=str(group.attrs["name"]),
             **{key: group[key][()] for key in _ARRAYS},
             query_cam_from_world=Rigid3d(group["query_R"][()], group["query_t"][()]),
             db_cam_from_world=Rigid3d(group["db_R"][()], group["db_t"][()]),
-            query_camera=Camera(model, int(w), int(h), tuple(map(float, params))),
+            query_camera=Camera.from_tokens(str(group.attrs["camera"]).split()),
         )
     except (KeyError, ValueError) as err:
         raise DgclocError(f"corrupt sample {group.name} ({err})", path) from None
