@@ -44,8 +44,8 @@ from .localize import PnPConfig, confs
 from .options import Bounds, check_number
 from .pairs import retrieval_pairs
 from .pipeline import localize_all
-from .provenance import fingerprint, read_h5_file
-from .verification import VerifyConfig
+from .provenance import existing_fingerprint, fingerprint
+from .verification import Verification, VerifyConfig
 
 Split = Literal["validation", "evaluation"]
 THRESHOLDS = ((0.01, 2.0), (0.05, 10.0))  # (fraction of the scene depth, degrees)
@@ -231,7 +231,8 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
         expected = match_stage.provenance(features_provenance(feature_path), smap, lists,
                                           matcher, topk, prepared.queries)
         timing = out / f"matches-{name}.time.json"
-        if _provenance_or_none(matches_path) != expected.fingerprint or not timing.exists():
+        if existing_fingerprint(matches_path, "match") != expected.fingerprint \
+                or not timing.exists():
             start = time.perf_counter()
             match_stage.main(feature_path, smap, lists, prepared.queries, matches_path,
                              matcher, topk, progress=progress)
@@ -270,22 +271,12 @@ def merge_folds(records: Iterable[RunRecord]) -> list[RunRecord]:
     return list(merged.values())
 
 
-def _provenance_or_none(path: Path) -> str | None:
-    """The fingerprint of an existing stage file (reused when it is what would be made)."""
-    try:
-        return read_h5_file(path, "match").fingerprint if Path(path).exists() else None
-    except DgclocError:
-        return None
-
-
 def accepted(query: QueryRecord, verify: VerifyConfig) -> bool:
     """Whether ``verify`` accepts the query's estimate."""
     if not query.estimated or query.verification is None:
         return False
     if not verify.enabled:
         return True
-    from .verification import Verification
-
     return not Verification(**query.verification).failures(verify)
 
 
@@ -296,9 +287,10 @@ def within(query: QueryRecord, threshold: tuple[float, float]) -> bool:
 def summarize(run: RunRecord, verify: VerifyConfig) -> dict:
     """Recall, median errors, accepted-pose precision and time of one run under ``verify``."""
     n = len(run.queries)
-    ok = [q for q in run.queries if accepted(q, verify)]
-    rel = [q.translation_rel if q in ok else np.inf for q in run.queries]
-    rot = [q.rotation_deg if q in ok else 180.0 for q in run.queries]
+    pairs = [(q, accepted(q, verify)) for q in run.queries]
+    ok = [q for q, keep in pairs if keep]
+    rel = [q.translation_rel if keep else np.inf for q, keep in pairs]
+    rot = [q.rotation_deg if keep else 180.0 for q, keep in pairs]
     good = [q for q in ok if within(q, PRECISION_THRESHOLD)]
     return {
         "scene": run.scene, "split": run.split, "matcher": run.matcher, "solver": run.solver,

@@ -144,7 +144,7 @@ def main(
             {r.name: r.cam_from_world for r in results}, gt, names, DEFAULT_THRESHOLDS
         )
         evaluations[matcher_name] = evaluation
-        refused[matcher_name] = sum((r.failure or "").startswith("rejected") for r in results)
+        refused[matcher_name] = sum(r.rejected_pose is not None for r in results)
         extra = run_facts(full_map, workdir / "map.h5", results, RunConfig(matcher_name, topk=topk))
         extra["protocol"] = "leave-one-out on the bundled Sacré-Cœur photos"
         extra["scene_scale"] = scale

@@ -38,7 +38,14 @@ from .localize import PnPConfig, PoseResult, estimate_pose
 from .log import logger
 from .options import COUNT, bounded, check_fields
 from .pairs import retrieval_pairs
-from .provenance import Provenance, file_digest, fingerprint, read_h5_file, require_input
+from .provenance import (
+    Provenance,
+    existing_fingerprint,
+    file_digest,
+    fingerprint,
+    read_h5_file,
+    require_input,
+)
 from .report import print_report, write_report
 from .scene_map import SceneMap
 from .verification import VerifyConfig, default_for, support_images
@@ -175,8 +182,7 @@ def localize_query(
     result = estimate_pose(name, keypoints, smap.xyz[points], camera, conf)
     if not result.success:
         return result
-    known = set(smap.image_names)
-    db = np.array([smap.image_index(d) for d in db_images if d in known], np.int64)
+    db = smap.image_indices(db_images)
     inlier_points = np.unique(points[result.inlier_mask])
     support = support_images(inlier_points, smap.track_offsets, smap.track_image, db)
     rest = ~result.inlier_mask
@@ -288,16 +294,6 @@ def plural(n: int, one: str, many: str) -> str:
     return f"{n} {one if n == 1 else many}"
 
 
-def _stage_provenance(path: Path, stage: str) -> Provenance | None:
-    """The provenance of an existing stage file, None when absent or unreadable."""
-    if not path.exists():
-        return None
-    try:
-        return read_h5_file(path, stage)
-    except DgclocError:
-        return None
-
-
 def run_scene(
     scene: Scene,
     workdir: Path,
@@ -321,8 +317,7 @@ def run_scene(
         extract_stage.confs["sift"], conf.max_keypoints
     )
     features_prov = extract_stage.provenance(scene.images, extract_conf)
-    existing = _stage_provenance(feature_path, "extract")
-    fresh = existing is not None and existing.fingerprint == features_prov.fingerprint
+    fresh = existing_fingerprint(feature_path, "extract") == features_prov.fingerprint
     wanted = sorted(set(scene.db_names) | set(query_cams))
     if not fresh or set(wanted) - set(list_h5_names(feature_path)):
         extract_stage.main(scene.images, feature_path, wanted, extract_conf,
@@ -333,8 +328,7 @@ def run_scene(
     map_path = workdir / "map.h5"
     map_prov = Provenance.create("map", scene.map_settings,
                                  {"features": features_prov.fingerprint})
-    existing = _stage_provenance(map_path, "map")
-    if existing is not None and existing.fingerprint == map_prov.fingerprint:
+    if existing_fingerprint(map_path, "map") == map_prov.fingerprint:
         smap = SceneMap.load(map_path)
     else:
         smap = scene.build_map(feature_path)
@@ -366,8 +360,7 @@ def run_scene(
     lists = match_stage.topk_lists(retrieval, query_cams, smap, conf.topk, str(pairs_path))
     expected = match_stage.provenance(features_prov, smap, lists, matcher, conf.topk,
                                       query_cams)
-    existing = _stage_provenance(matches_path, "match")
-    if existing is None or existing.fingerprint != expected.fingerprint:
+    if existing_fingerprint(matches_path, "match") != expected.fingerprint:
         match_stage.main(feature_path, smap, lists, query_cams, matches_path, matcher,
                          conf.topk, progress)
     timings["match"] = time.perf_counter() - t

@@ -106,6 +106,17 @@ def read_h5_file(path: Path, stage: str) -> Provenance:
         return read_h5(fd, Path(path), stage)
 
 
+def existing_fingerprint(path: Path, stage: str) -> str | None:
+    """The fingerprint of an existing stage file; None when absent, unreadable or unrecorded
+    (reuse decisions: such a file is simply rebuilt)."""
+    if not Path(path).exists():
+        return None
+    try:
+        return read_h5_file(path, stage).fingerprint
+    except DgclocError:
+        return None
+
+
 def require_input(consumer: Provenance, consumer_path: Path, stage: str,
                   source: Provenance, source_path: Path) -> None:
     """Refuse ``source`` unless ``consumer`` was made from exactly that stage file."""

@@ -9,6 +9,7 @@ many points as it has keypoints. No descriptor is stored.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,14 +68,20 @@ class SceneMap:
     def num_images(self) -> int:
         return len(self.image_names)
 
+    @functools.cached_property
+    def _name_to_index(self) -> dict[str, int]:
+        return {n: i for i, n in enumerate(self.image_names)}
+
     def image_index(self, name: str) -> int:
         try:
             return self._name_to_index[name]
-        except AttributeError:
-            self._name_to_index = {n: i for i, n in enumerate(self.image_names)}
-            return self.image_index(name)
         except KeyError:
             raise DgclocError(f"image {name!r} is not a database image of the map") from None
+
+    def image_indices(self, names: Iterable[str]) -> np.ndarray:
+        """Indices of those ``names`` that are database images of the map (others skipped)."""
+        return np.array([self._name_to_index[n] for n in names if n in self._name_to_index],
+                        np.int64)
 
     def cam_from_world(self, index: int) -> Rigid3d:
         return Rigid3d.from_quat_wxyz(self.cam_from_world_q[index], self.cam_from_world_t[index])

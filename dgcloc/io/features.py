@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import DgclocError
 from ..geometry import Camera
-from ..provenance import Provenance, read_h5
+from ..provenance import Provenance, read_h5_file
 
 
 @dataclass
@@ -54,8 +54,7 @@ def list_h5_names(path: Path) -> list[str]:
 
 def features_provenance(path: Path) -> Provenance:
     """The extraction settings a features file records (refused when it records none)."""
-    with open_h5(path, "r") as fd:
-        return read_h5(fd, Path(path), "extract")
+    return read_h5_file(path, "extract")
 
 
 def check_image_size(name: str, camera: Camera, features: Features, path: Path) -> None:

@@ -112,6 +112,8 @@ def load_torch_file(
     except Exception as exc:
         raise error(f"not a readable {what} ({first_line(exc)})", path) from None
     try:
+        # weights_only=False only hands unpickling to ``_RestrictedUnpickler``, whose
+        # find_class is the allow-list: any other global stops the load before it is called.
         return torch.load(
             path, map_location="cpu", weights_only=False, pickle_module=_RESTRICTED_PICKLE
         )
