@@ -27,8 +27,9 @@ import torch
 from .evaluation import matching_precision, quantile_linear, reprojection_auc
 from .geometry import rotation_angle_deg
 from .io.atomic import atomic_path, write_text_atomic
-from .localize import PnPConfig, estimate_pose
-from .localize import confs as pnp_confs
+from .model.config import MATCH_THRESHOLD
+from .pnp import PnPConfig, estimate_pose
+from .pnp import confs as pnp_confs
 from .training.samples import MatchingSample, control_outliers, item_rng, to_tensors
 
 MatchFn = Callable[[MatchingSample], np.ndarray]
@@ -68,15 +69,18 @@ def oracle(sample: MatchingSample) -> np.ndarray:
     return sample.gt_pairs
 
 
-def dgcgnn(model: torch.nn.Module, bf16: bool = False) -> MatchFn:
-    """Matches of the model's classifier (probability above its threshold)."""
+def dgcgnn(
+    model: torch.nn.Module, bf16: bool = False, match_threshold: float = MATCH_THRESHOLD
+) -> MatchFn:
+    """Matches of the model's classifier: candidates with probability above ``match_threshold``."""
     device = next(model.parameters()).device
 
     @torch.inference_mode()
     def match(sample: MatchingSample) -> np.ndarray:
         t = to_tensors(sample)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = model(*(t[k].to(device) for k in ("pts2d", "color2d", "pts3d", "color3d")))
+            inputs = (t[k].to(device) for k in ("pts2d", "color2d", "pts3d", "color3d"))
+            out = model(*inputs, match_threshold=match_threshold)
         return out["matches"].cpu().numpy().reshape(-1, 2)
 
     return match

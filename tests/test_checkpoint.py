@@ -82,6 +82,23 @@ def test_save_and_load_round_trip(tmp_path: Path) -> None:
     assert torch.equal(_scores(model), _scores(loaded))
 
 
+def test_files_with_the_former_match_threshold_field_load(tmp_path: Path) -> None:
+    """Version-1 files written while the threshold was a config field (e.g. the shipped weights)
+    still load: the field is dropped, the threshold is now given at inference."""
+    import dgcloc
+
+    torch.manual_seed(0)
+    model = DGCGNN(DGCGNNConfig.gomatch()).eval()
+    save_matcher(model, tmp_path / "g.pt")
+    payload = torch.load(tmp_path / "g.pt", weights_only=True)
+    payload["config"]["match_threshold"] = 0.7
+    torch.save(payload, tmp_path / "old.pt")
+    assert load_matcher(tmp_path / "old.pt").cfg == model.cfg
+    assert torch.equal(_scores(load_matcher(tmp_path / "old.pt")), _scores(model))
+    if dgcloc.DEFAULT_WEIGHTS.exists():
+        assert dgcloc.load_matcher().cfg == DGCGNNConfig()
+
+
 @needs_fixtures
 def test_old_lightning_globals_use_the_restricted_unpickler(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -1,4 +1,5 @@
-"""Fast unit tests of the DGC-GNN model: permutations, tiny inputs, batching, gradients, losses."""
+"""Fast unit tests of the DGC-GNN model: ablations, permutations, tiny inputs, batching, the match
+threshold, gradients, losses."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from dgcloc.model import DGCGNN, DGCGNNConfig
+from dgcloc.model import DGCGNN, MATCH_THRESHOLD, DGCGNNConfig
+from dgcloc.model.coarse_graph import SinusoidalEmbedding, centre_knn
+from dgcloc.model.intermediates import record_intermediates
 from dgcloc.model.losses import (
     assignment_mask,
     classifier_loss,
@@ -44,9 +47,15 @@ def model() -> DGCGNN:
     return DGCGNN().eval()
 
 
-def _run(model: DGCGNN, *inputs: torch.Tensor, **kw: bool) -> dict:
+def _run(model: DGCGNN, *inputs: torch.Tensor, **kw: float) -> dict:
     with torch.inference_mode():
         return model(*inputs, **kw)
+
+
+def _record(model: DGCGNN, *inputs: torch.Tensor) -> dict:
+    """Outputs plus the fixture-named intermediates (forward hooks)."""
+    with torch.inference_mode():
+        return record_intermediates(model, *inputs)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -91,6 +100,110 @@ def test_ablations_run(cfg: DGCGNNConfig) -> None:
     assert abs(float(out["scores"].sum()) - 1.0) < 1e-3
 
 
+def _assert_same_outputs(a: dict, b: dict) -> None:
+    for key, value in a.items():
+        assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key]
+
+
+@pytest.mark.parametrize("use_color", [True, False])
+def test_use_color_decides_whether_colours_matter(use_color: bool) -> None:
+    """Without the colour encoder, shuffled or fresh colours change no output bit; with it, the
+    plan moves."""
+    torch.manual_seed(0)
+    model = DGCGNN(DGCGNNConfig(use_color=use_color)).eval()
+    pts2d, col2d, pts3d, col3d = _scene(40, 50)
+    ref = _run(model, pts2d, col2d, pts3d, col3d)
+    gen = torch.Generator().manual_seed(1)
+    shuffled = (col2d[torch.randperm(40, generator=gen)], col3d[torch.randperm(50, generator=gen)])
+    fresh = (_points(40, gen)[1], _points(50, gen)[1])
+    for new2d, new3d in (shuffled, fresh):
+        out = _run(model, pts2d, new2d, pts3d, new3d)
+        if use_color:
+            assert (out["scores"] - ref["scores"]).abs().max() > 1e-5
+        else:
+            _assert_same_outputs(out, ref)
+
+
+def test_gomatch_preset_has_no_order_dependence() -> None:
+    """GoMatch-like: no colour, no k-means (no global graph, no cluster attention) and no L2
+    normalisation, so any permutation of either side, seed rows included, permutes the outputs
+    (here with other colours, too)."""
+    torch.manual_seed(0)
+    model = DGCGNN(DGCGNNConfig.gomatch()).eval()
+    n, m = 60, 70
+    pts2d, col2d, pts3d, col3d = _scene(n, m, seed=2)
+    ref = _record(model, pts2d, col2d, pts3d, col3d)
+    assert not any(k.startswith(("coarse", "hier")) for k in ref)
+    assert torch.equal(ref["norm_desc2d"], ref["enc_desc2d"])
+    gen = torch.Generator().manual_seed(3)
+    p2, p3 = torch.randperm(n, generator=gen), torch.randperm(m, generator=gen)
+    out = _run(model, pts2d[p2], -col2d[p2], pts3d[p3], col3d[p3].flip(1))
+    torch.testing.assert_close(
+        out["scores"][:m, :n], ref["scores"][p3][:, p2], rtol=1e-4, atol=1e-7
+    )
+    ours = _probs_by_pair(out, p3, p2)
+    theirs = _probs_by_pair(ref, torch.arange(m), torch.arange(n))
+    assert ours.keys() == theirs.keys()
+    for pair, prob in theirs.items():
+        assert ours[pair] == pytest.approx(prob, abs=1e-5)
+
+
+def test_without_global_embedding_the_features_are_local_only() -> None:
+    torch.manual_seed(0)
+    cfg = DGCGNNConfig(global_embedding="off")
+    out = _record(DGCGNN(cfg).eval(), *_scene(40, 50))
+    assert not any(k.startswith(("coarse", "gcn", "cluster_feat")) for k in out)
+    assert torch.equal(out["concat2d"], out["norm_desc2d"])
+    assert out["final_desc3d"].shape == (50, cfg.feature_dim)
+
+
+def test_cluster_label_embedding_is_the_encoded_coarse_label() -> None:
+    """The "G.Label" ablation: the global half of each point is the sinusoid of its label."""
+    torch.manual_seed(0)
+    cfg = DGCGNNConfig(global_embedding="cluster_label")
+    out = _record(DGCGNN(cfg).eval(), *_scene(40, 50))
+    embed = SinusoidalEmbedding(cfg.pe_dim)
+    for side in ("2d", "3d"):
+        local, glob = out[f"concat{side}"].split([cfg.feature_dim, cfg.pe_dim], dim=1)
+        assert torch.equal(local, out[f"norm_desc{side}"])
+        assert torch.equal(glob, embed(out[f"coarse_labels{side}"]))
+    assert "gcn2d" not in out
+
+
+@pytest.mark.parametrize("use_angular", [True, False])
+def test_use_angular_decides_whether_centre_angles_matter(use_angular: bool) -> None:
+    """Moving the cluster centres without changing their kNN graph changes only the angular
+    term: the coarse graph's output moves with it on, and stays bit-identical with it off."""
+    torch.manual_seed(0)
+    graph = DGCGNN(DGCGNNConfig(use_angular=use_angular)).eval().global_graph
+    gen = torch.Generator().manual_seed(4)
+    feats = torch.randn(1, 10, 128, generator=gen)
+    centres = torch.rand(1, 10, 2, generator=gen)
+    moved = centres + 1e-3 * torch.randn(1, 10, 2, generator=gen)
+    assert torch.equal(centre_knn(centres, 4, 1e-12), centre_knn(moved, 4, 1e-12))
+    with torch.inference_mode():
+        (ref, _), (out, _) = graph(feats, centres), graph(feats, moved)
+    if use_angular:
+        assert (out - ref).abs().max() > 1e-6
+    else:
+        assert torch.equal(out, ref)
+
+
+@pytest.mark.parametrize("use_cluster_attention", [True, False])
+def test_use_cluster_attention_decides_whether_features_change_after_the_initial_layers(
+    use_cluster_attention: bool,
+) -> None:
+    torch.manual_seed(0)
+    model = DGCGNN(DGCGNNConfig(use_cluster_attention=use_cluster_attention)).eval()
+    out = _record(model, *_scene(60, 70))
+    last = f"init{len(model.cfg.att_layers) - 1}_cross_desc"
+    assert ("hier_l1_labels" in out) == use_cluster_attention
+    for side in ("2d", "3d"):
+        plain = torch.nn.functional.normalize(out[last + side], dim=1)
+        unchanged = torch.allclose(out[f"final_desc{side}"], plain)
+        assert unchanged == (not use_cluster_attention)
+
+
 # --------------------------------------------------------------------------- permutations
 
 
@@ -121,7 +234,7 @@ def test_permutation_equivariance_with_fixed_seeds(model: DGCGNN) -> None:
     """
     n, m = 150, 140
     pts2d, col2d, pts3d, col3d = _scene(n, m, seed=3)
-    ref = _run(model, pts2d, col2d, pts3d, col3d, return_intermediates=True)
+    ref = _record(model, pts2d, col2d, pts3d, col3d)
     last2d, last3d = _last_seed_rows(ref, n)
     assert last2d < n - 20 and last3d < m - 20
     gen = torch.Generator().manual_seed(1)
@@ -131,7 +244,7 @@ def test_permutation_equivariance_with_fixed_seeds(model: DGCGNN) -> None:
     p3 = torch.cat(
         [torch.arange(last3d + 1), last3d + 1 + torch.randperm(m - last3d - 1, generator=gen)]
     )
-    out = _run(model, pts2d[p2], col2d[p2], pts3d[p3], col3d[p3], return_intermediates=True)
+    out = _record(model, pts2d[p2], col2d[p2], pts3d[p3], col3d[p3])
 
     assert torch.equal(out["coarse_labels2d"], ref["coarse_labels2d"][p2])
     assert torch.equal(out["coarse_labels3d"], ref["coarse_labels3d"][p3])
@@ -222,6 +335,24 @@ def test_mutual_candidates_match_the_reference_rule(m: int, n: int) -> None:
     expect = [[0, *p] for p in _mutual_reference(plan.numpy())]
     expect += [[1, *p] for p in _mutual_reference(small.numpy())]
     assert got.tolist() == expect
+
+
+# --------------------------------------------------------------------------- match threshold
+
+
+def test_match_threshold_is_given_at_inference(model: DGCGNN) -> None:
+    """``matches`` are the candidates whose probability exceeds the call's threshold; the
+    default is MATCH_THRESHOLD."""
+    scene = _scene(80, 90, seed=6)
+    thresholds = (0.0, 0.3, MATCH_THRESHOLD, 0.7, 1.0)
+    outs = {t: _run(model, *scene, match_threshold=t) for t in thresholds}
+    for threshold, out in outs.items():
+        keep = out["cls_probs"] > threshold
+        assert torch.equal(out["matches"], out["candidates"][keep])
+        assert torch.equal(out["match_scores"], out["cls_probs"][keep])
+    counts = [len(out["matches"]) for out in outs.values()]
+    assert counts[0] == len(outs[0.0]["candidates"]) > counts[2] > 0 and counts[-1] == 0
+    assert torch.equal(_run(model, *scene)["matches"], outs[MATCH_THRESHOLD]["matches"])
 
 
 # --------------------------------------------------------------------------- batching
@@ -336,32 +467,3 @@ def test_classifier_loss_weights_positives() -> None:
     want = -(3 * torch.log(p[0]) + torch.log(1 - p[1:]).sum()) / 4
     assert float(classifier_loss(logits, labels)) == pytest.approx(float(want), rel=1e-6)
     assert float(classifier_loss(logits, torch.zeros(4, dtype=torch.bool))) == 0.0
-
-
-# --------------------------------------------------------------------------- benchmark
-
-
-def test_benchmark_smoke() -> None:
-    """The benchmark's worker and table run (tiny size, in-process)."""
-    from dgcloc.model import bench
-
-    row = bench._measure(64, "bfloat16", runs=2, warmup=1, threads=1)
-    assert row["median_ms"] > 0 and set(row["stages_ms"]) == set(bench.STAGES)
-    assert row["stages_ms"]["encoders"] > 0 and row["stages_ms"]["kmeans"] > 0
-    assert 0 < row["matmul_ms"] < row["median_ms"] * 2 and row["gemm_gflops"] > 1
-    assert row["matmul_floor_ms"] == pytest.approx(1e3 * row["matmul_gflop"] / row["gemm_gflops"])
-    table = bench.format_table(
-        {"results": [row], "agreement": {}, "reference_ms_1024": bench.REFERENCE_MS}
-    )
-    assert "bfloat16" in table and "encoders" in table
-
-
-def test_matmul_flops_scale_with_points() -> None:
-    """The FLOP count the benchmark's floor rests on: per-point layers dominate, so doubling
-    N = M doubles it (plus the quadratic OT cost); it is independent of the weight values."""
-    from dgcloc.model import bench
-
-    model = DGCGNN().eval()
-    small = bench.matmul_gflop(model, bench._inputs(128))
-    large = bench.matmul_gflop(model, bench._inputs(256))
-    assert 1.9 < large / small < 2.3

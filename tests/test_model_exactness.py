@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from dgcloc.model import load_matcher
+from dgcloc.model.intermediates import record_intermediates
 from dgcloc.model.sinkhorn import augment_cost, log_sinkhorn
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "dgcgnn_reference"
@@ -55,7 +56,7 @@ def runs(model: torch.nn.Module) -> dict[str, tuple[dict, dict]]:
     for case in CASES:
         ref = dict(np.load(FIXTURES / f"case_{case}.npz", allow_pickle=False))
         with torch.inference_mode():
-            out = model(*(torch.from_numpy(ref[k]) for k in INPUTS), return_intermediates=True)
+            out = record_intermediates(model, *(torch.from_numpy(ref[k]) for k in INPUTS))
         results[case] = (ref, {k: _numpy(v) for k, v in out.items()})
     return results
 

@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import DgclocError
+from ..model.config import MATCH_THRESHOLD
 from ..options import COUNT, NON_NEGATIVE_INT, UNIT_INTERVAL, bounded, check_fields
 from ..provenance import file_digest
 from . import register
@@ -36,7 +37,7 @@ MERGE_MODES = ("after", "before")
 class DGCGNNMatcherConfig:
     weights: Path | None = None
     merge: Literal["after", "before"] = "after"
-    threshold: float = bounded(0.5, UNIT_INTERVAL, "--match-threshold")
+    threshold: float = bounded(MATCH_THRESHOLD, UNIT_INTERVAL, "--match-threshold")
     min_points: int = bounded(10, COUNT)
     max_points: int = bounded(1024, COUNT)
     seed: int = bounded(933, NON_NEGATIVE_INT)  # the reference's evaluation seed
@@ -65,7 +66,7 @@ class DGCGNNMatcher:
     needs_descriptors = False
 
     def __init__(self, weights: str | Path | None = None, merge: str = "after",
-                 threshold: float = 0.5, bf16: bool = False, **options):
+                 threshold: float = MATCH_THRESHOLD, bf16: bool = False, **options):
         from .. import load_matcher
 
         self.conf = DGCGNNMatcherConfig(
@@ -121,13 +122,13 @@ class DGCGNNMatcher:
         col3d = [torch.as_tensor(colors_to_unit(db.colors[k]), device=device) for db, k in kept]
         # All retrieved db images of the query in one batched forward (same 2D side).
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.conf.bf16):
-            outputs = self.model.forward_batch(pts2d, col2d, pts3d, col3d)
+            outputs = self.model.forward_batch(pts2d, col2d, pts3d, col3d,
+                                               match_threshold=self.conf.threshold)
         per_image = []
         for (db, keep), out in zip(kept, outputs, strict=True):
-            probs = out["match_probs"][:-1, :-1].float().cpu().numpy()
-            i3d, i2d = np.nonzero(probs > self.conf.threshold)
+            i3d, i2d = out["matches"].cpu().numpy().T
             per_image.append(Matches2D3D(i2d.astype(np.int64), db.point_index[keep][i3d],
-                                         probs[i3d, i2d].astype(np.float32)))
+                                         out["match_scores"].float().cpu().numpy()))
         return merge_matches(per_image)
 
 

@@ -20,10 +20,12 @@ from ..io.atomic import atomic_path
 from ..io.safe_load import first_line, load_torch_file
 from .config import DGCGNNConfig
 from .dgcgnn import DGCGNN
-from .runtime import keep_freed_memory
 
 FORMAT = "dgcloc-dgcgnn"
 VERSION = 1
+# Config fields that files of this version may still carry but the model no longer has: the
+# match threshold became an inference argument (config.MATCH_THRESHOLD).
+_DROPPED_CONFIG_FIELDS = ("match_threshold",)
 
 
 class WeightsError(DgclocError, ValueError):
@@ -144,7 +146,8 @@ def _read(path: Path) -> tuple[DGCGNNConfig, dict[str, Tensor]]:
             config = ckpt["config"]
             if isinstance(config, DGCGNNConfig):  # re-validated: unpickling skips __init__
                 config = dataclasses.asdict(config)
-            cfg = DGCGNNConfig.from_dict(dict(config))
+            config = {k: v for k, v in dict(config).items() if k not in _DROPPED_CONFIG_FIELDS}
+            cfg = DGCGNNConfig.from_dict(config)
         except (KeyError, TypeError, ValueError) as exc:
             raise WeightsError(f"bad config ({exc})", path) from None
         state = ckpt.get("state_dict")
@@ -154,17 +157,13 @@ def _read(path: Path) -> tuple[DGCGNNConfig, dict[str, Tensor]]:
     return _convert_authors(ckpt, path)
 
 
-def load_matcher(
-    path: str | Path, device: str | torch.device = "cpu", tune_allocator: bool = True
-) -> DGCGNN:
+def load_matcher(path: str | Path, device: str | torch.device = "cpu") -> DGCGNN:
     """Load a dgcloc weights file or an authors' Lightning checkpoint, in eval mode.
 
-    ``tune_allocator`` applies :func:`~dgcloc.model.runtime.keep_freed_memory` (process-wide),
-    which makes CPU forwards 15-25 % faster.
+    It changes no process-wide setting; CPU forwards get 15-25 % faster when the program opts in
+    to :func:`dgcloc.performance.allocator.keep_freed_memory`.
     """
     path = Path(path)
-    if tune_allocator:
-        keep_freed_memory()
     cfg, state = _read(path)
     model = DGCGNN(cfg)
     try:

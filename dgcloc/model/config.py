@@ -9,6 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
+# §2.12 classifier probability above which a candidate is a match. An inference setting, not a
+# hyper-parameter: the same weights are run with other values (the README's 0.7 for Cambridge),
+# so it is given to each forward, matcher and benchmark call and this is its one default.
+MATCH_THRESHOLD = 0.5
+
 GlobalEmbedding = Literal["gcn", "off", "cluster_label"]
 AttLayer = Literal["self", "cross"]
 
@@ -55,11 +60,11 @@ class DGCGNNConfig:
     sinkhorn_tol: float = 1e-6
     bin_cost_init: float = 1.0
     ot_cost_clamp: float = 1e-30
-    # §2.11-2.12 mutual NN (union fallback when <= 4 mutual pairs) and the inlier classifier.
+    # §2.11-2.12 mutual NN (union fallback when <= 4 mutual pairs) and the inlier classifier
+    # (its threshold is :data:`MATCH_THRESHOLD`, given at inference).
     mutual_fallback: int = 4
     classifier_dim: int = 128
     classifier_blocks: int = 4
-    match_threshold: float = 0.5
 
     def __post_init__(self) -> None:
         if self.global_embedding not in _GLOBAL_EMBEDDINGS:

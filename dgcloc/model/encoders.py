@@ -1,4 +1,5 @@
-"""PointResNet (spec §2.1): the position/colour encoders and the classifier trunk.
+"""PointResNet (spec §2.1): the position/colour encoders and the classifier trunk; the sum of
+the encoder outputs and its per-point L2 normalisation (§2.2).
 
 All convolutions are 1x1, i.e. per-point linear layers on packed (P, C) rows.
 """
@@ -8,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .segments import Segments, instance_norm
@@ -71,3 +73,25 @@ def run_together(
         y = norm(torch.bmm(norm(torch.bmm(x, w1)), w2))
         x = x + torch.relu(y)
     return list(x.unbind(0))
+
+
+class EncoderSum(nn.Module):
+    """f = F_b(b) + F_c(c): the local descriptor is the sum of the encoder outputs (one of them
+    without colour). A module, so that forward hooks see the encoder outputs and their sum."""
+
+    def forward(self, *encodings: Tensor) -> Tensor:
+        total = encodings[0]
+        for encoding in encodings[1:]:
+            total = total + encoding
+        return total
+
+
+class L2Normalize(nn.Module):
+    """Per-point L2 normalisation, x / max(‖x‖₂, eps) (spec §2.2)."""
+
+    def __init__(self, eps: float) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.normalize(x, dim=1, eps=self.eps)

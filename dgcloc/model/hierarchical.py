@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .attention import LoFTRLayer
 from .config import DGCGNNConfig
 from .kmeans import kmeans
+from .linear_attention import LoFTRLayer
 from .segments import Segments
 
 

@@ -7,7 +7,7 @@ each row carries a group id, and every group has its own k centres.
 from __future__ import annotations
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from .segments import CHUNK, Chunks
 
@@ -77,6 +77,19 @@ def kmeans(x: Tensor, groups: Tensor, num_groups: int, k: int, iters: int) -> tu
             count = torch.bincount(flat, minlength=num_groups * k).to(x.dtype)
             centres = sums.div_(count[:, None]).view(num_groups, k, dim)
         return labels, torch.nan_to_num(centres, nan=-1.0)
+
+
+class KMeans(nn.Module):
+    """:func:`kmeans` with a fixed number of clusters and iterations. A module, so that forward
+    hooks see its labels and centres."""
+
+    def __init__(self, k: int, iters: int) -> None:
+        super().__init__()
+        self.k = k
+        self.iters = iters
+
+    def forward(self, x: Tensor, groups: Tensor, num_groups: int) -> tuple[Tensor, Tensor]:
+        return kmeans(x, groups, num_groups, self.k, self.iters)
 
 
 def cluster_mean(x: Tensor, cluster: Tensor, num_clusters: int) -> Tensor:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 
 def pairwise_l2(x: Tensor, y: Tensor, clamp: float) -> Tensor:
@@ -18,6 +18,23 @@ def pairwise_l2(x: Tensor, y: Tensor, clamp: float) -> Tensor:
     y_sq = y.pow(2).sum(-1, keepdim=True)
     dist = torch.baddbmm(y_sq.transpose(-2, -1), x, y.transpose(-2, -1), alpha=-2)
     return dist.add_(x_sq).clamp_min_(clamp).sqrt_()
+
+
+class TransportCost(nn.Module):
+    """(B, M, C) 3D and (B, N, C) 2D features -> (B, M, N) OT cost, their Euclidean distances.
+
+    Always float32, also under bf16 autocast: the cost is divided by ε = 0.1, which would amplify
+    bf16 rounding (~4e-3) to ~4 % in the plan. A module, so that forward hooks see its inputs
+    (the final descriptors) and the cost.
+    """
+
+    def __init__(self, clamp: float) -> None:
+        super().__init__()
+        self.clamp = clamp
+
+    def forward(self, f3: Tensor, f2: Tensor) -> Tensor:
+        with torch.autocast(f3.device.type, enabled=False):
+            return pairwise_l2(f3.float(), f2.float(), self.clamp)
 
 
 def augment_cost(cost: Tensor, rows: Tensor, bin_cost: Tensor) -> Tensor:

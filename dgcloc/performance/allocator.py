@@ -1,9 +1,11 @@
-"""Process-level CPU settings that the matcher's speed depends on.
+"""The glibc allocator setting that the matcher's CPU speed depends on, for programs to opt in to.
 
 A forward at N = M = 1024 allocates and frees hundreds of 1-8 MB activations. glibc returns such
 blocks to the kernel (mmap/trim) and gets them back as fresh zero pages on the next forward:
 ~10-30k page faults per forward, 15-25 % of the run time on a 2-core machine. Keeping freed
 memory in the heap removes that; the cost is that the process's RSS stays at its high-water mark.
+That is a whole-process trade-off, so the library never makes it: the ``dgcloc`` command and the
+benchmark call :func:`keep_freed_memory` themselves.
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ import math
 import torch
 from torch import Tensor, nn
 
-from .attention import EdgeConv
 from .config import DGCGNNConfig
+from .edgeconv import EdgeConv
 from .graph import NeighbourGraph, square_distance
 from .segments import Segments
 

@@ -10,7 +10,7 @@ Inputs are the fixture case C (N = M = 1024) when ``../shared`` is present, subs
 smaller sizes, else synthetic bearings; weights are the fixture checkpoint or a seeded random
 init (speed does not depend on the weight values).
 
-    python -m dgcloc.model.bench --out docs/bench.json
+    python -m dgcloc.performance.bench --out docs/bench.json
 """
 
 from __future__ import annotations
@@ -30,9 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checkpoint import load_matcher
-from .dgcgnn import DGCGNN
-from .runtime import keep_freed_memory
+from ..model import DGCGNN, load_matcher
+from .allocator import keep_freed_memory
 
 FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "dgcgnn_reference"
 STAGES = (
@@ -54,7 +53,7 @@ GEMM_SHAPES = ((2048, 256, 256), (2048, 256, 512), (2048, 512, 512), (2048, 1024
 def _model() -> DGCGNN:
     ckpt = FIXTURES / "dgcgnn_reference_random.ckpt"
     if ckpt.is_file():
-        return load_matcher(ckpt, tune_allocator=False)
+        return load_matcher(ckpt)
     torch.manual_seed(0)
     return DGCGNN().eval()
 
@@ -188,7 +187,7 @@ def agreement(threads: int = 2, weights: Path | None = None) -> dict[str, dict[s
     ``weights`` replaces the fixture's random weights, whose decisions are all near-ties.
     """
     torch.set_num_threads(threads)
-    model = load_matcher(weights, tune_allocator=False) if weights else _model()
+    model = load_matcher(weights) if weights else _model()
     result = {}
     for case in ("A", "B", "C"):
         path = FIXTURES / f"case_{case}.npz"
@@ -227,15 +226,15 @@ def run_benchmark(
 ) -> dict[str, Any]:
     """Benchmark every (size, dtype) in its own subprocess; returns machine info and results.
 
-    ``tune_allocator`` applies :func:`~dgcloc.model.runtime.keep_freed_memory` in the workers,
-    as :func:`~dgcloc.model.load_matcher` does by default.
+    ``tune_allocator`` makes the workers opt in to :func:`.allocator.keep_freed_memory`, as the
+    ``dgcloc`` command does.
     """
     results = []
     for size in sizes:
         for dtype in dtypes:
             args = json.dumps([size, dtype, runs, warmup, threads, tune_allocator])
             proc = subprocess.run(
-                [sys.executable, "-m", "dgcloc.model.bench", "--worker", args],
+                [sys.executable, "-m", "dgcloc.performance.bench", "--worker", args],
                 capture_output=True,
                 text=True,
                 check=True,
