@@ -27,7 +27,8 @@ from dgcloc.log import logger
 
 FORMAT = "dgcloc.evaluation/1"
 QUANTILES = (0.25, 0.5, 0.75)
-PROTOCOLS = ("hloc", "gomatch")
+# The metric conventions every Evaluation is summarised under (its .hloc and .gomatch).
+METRIC_PROTOCOLS = ("hloc", "gomatch")
 FAILED_ROTATION_DEG = 180.0
 
 NON_FINITE_NOTE = (
@@ -237,8 +238,9 @@ class Evaluation:
         return cls(queries, summarize_hloc(queries, th), summarize_gomatch(queries, th), th)
 
     def summary(self, protocol: str) -> ProtocolSummary:
-        if protocol not in PROTOCOLS:
-            raise ValueError(f"unknown protocol {protocol!r}, expected one of {PROTOCOLS}")
+        if protocol not in METRIC_PROTOCOLS:
+            raise ValueError(f"unknown protocol {protocol!r}, expected one of "
+                             f"{METRIC_PROTOCOLS}")
         return self.hloc if protocol == "hloc" else self.gomatch
 
     def to_dict(self) -> dict[str, object]:

@@ -71,6 +71,25 @@ class Rigid3d:
         return cls(quat_wxyz_to_rotmat(q_wxyz), np.asarray(translation, dtype=np.float64))
 
     @classmethod
+    def from_matrix(cls, matrix: np.ndarray, snap: bool = True) -> Rigid3d:
+        """The transform ``[R | t]`` of a 3×4 or 4×4 matrix (a 4×4's last row is not read).
+
+        With ``snap`` the rotation is first projected onto SO(3): the nearest rotation in the
+        Frobenius norm, ``U · diag(1, 1, ±1) · Vᵀ`` from the SVD with the sign that makes the
+        determinant +1. Text poses (7-Scenes' and ScanNet's ``pose.txt``) are orthonormal to
+        only ~1e-4, and :meth:`inverse` takes Rᵀ for R⁻¹. ``snap=False`` keeps R as given, for
+        poses already written from quaternions (MegaDepth's).
+        """
+        m = np.array(matrix, dtype=np.float64)  # a copy: the transform must not alias it
+        if m.shape not in ((3, 4), (4, 4)):
+            raise ValueError(f"a rigid transform needs a 3x4 or 4x4 matrix, got shape {m.shape}")
+        rotation = m[:3, :3]
+        if snap:
+            u, _, vt = np.linalg.svd(rotation)
+            rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+        return cls(rotation, m[:3, 3])
+
+    @classmethod
     def from_pycolmap(cls, rigid: pycolmap.Rigid3d) -> Rigid3d:
         return cls(rigid.rotation.matrix(), np.asarray(rigid.translation))
 

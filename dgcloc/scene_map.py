@@ -17,6 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pycolmap
+import scipy.sparse
 from rich.progress import track
 from scipy.spatial import cKDTree
 
@@ -91,15 +92,33 @@ class SceneMap:
         lo, hi = self.obs_offsets[index], self.obs_offsets[index + 1]
         return self.obs_keypoint[lo:hi], self.obs_point[lo:hi]
 
-    def covisibility(self) -> np.ndarray:
-        """(I, I) number of 3D points shared by each pair of database images."""
-        lengths = np.diff(self.track_offsets)
-        point_of_entry = np.repeat(np.arange(self.num_points), lengths)
-        incidence = np.zeros((self.num_images, self.num_points), dtype=np.float32)
-        incidence[self.track_image, point_of_entry] = 1.0
-        covis = incidence @ incidence.T
-        np.fill_diagonal(covis, 0)
-        return covis.astype(np.int64)
+    def incidence(self) -> scipy.sparse.csr_array:
+        """(I, P) int64 image × point matrix: 1 where the point's track lists the image.
+
+        Sparse, so it grows with the track entries: a dense one of an Aachen-sized map
+        (thousands of images × 1.5 M points) would take tens of GB.
+        """
+        point_of_entry = np.repeat(np.arange(self.num_points), np.diff(self.track_offsets))
+        incidence = scipy.sparse.csr_array(
+            (np.ones(len(self.track_image), np.int64), (self.track_image, point_of_entry)),
+            shape=(self.num_images, self.num_points))
+        incidence.data[:] = 1  # an entry listed twice still counts once
+        return incidence
+
+    def covisibility(self) -> scipy.sparse.csr_array:
+        """(I, I) int64 number of 3D points shared by each pair of database images.
+
+        Sparse, with only the pairs sharing a point stored (none on the diagonal), each row's
+        column indices sorted.
+        """
+        incidence = self.incidence()
+        covis = (incidence @ incidence.T).tocoo()
+        off_diagonal = covis.row != covis.col
+        covis = scipy.sparse.csr_array(
+            (covis.data[off_diagonal], (covis.row[off_diagonal], covis.col[off_diagonal])),
+            shape=covis.shape)
+        covis.sort_indices()
+        return covis
 
     def without_images(self, names: Iterable[str], min_track_length: int = 2) -> SceneMap:
         """The map as if built without ``names``: their observations removed, and points
@@ -227,6 +246,7 @@ def read_model(model_dir: Path) -> pycolmap.Reconstruction:
         raise DgclocError("COLMAP model folder not found", model_dir)
     if not any((model_dir / f"images.{ext}").exists() for ext in ("bin", "txt")):
         raise DgclocError("no COLMAP model here (expected images.bin or images.txt)", model_dir)
+    _check_binary_counts(model_dir)
     try:
         rec = pycolmap.Reconstruction(model_dir)
     except Exception as err:  # pycolmap raises plain RuntimeError/ValueError on bad files
@@ -236,6 +256,31 @@ def read_model(model_dir: Path) -> pycolmap.Reconstruction:
     if rec.num_reg_images() == 0:
         raise DgclocError("COLMAP model has no registered images", model_dir)
     return rec
+
+
+# The smallest record of each binary model file (COLMAP's layout), e.g. a 3D point with an
+# empty track: id 8 + xyz 24 + rgb 3 + error 8 + track length 8 bytes.
+MIN_RECORD_BYTES = {"cameras.bin": 32, "images.bin": 74, "points3D.bin": 51}
+
+
+def _check_binary_counts(model_dir: Path) -> None:
+    """Refuse a binary file whose record count cannot fit in it (truncated, or not COLMAP's).
+
+    pycolmap trusts the count in the header: a truncated points3D.bin makes it allocate for
+    the count it reads and fail after minutes, instead of at once.
+    """
+    for name, record in MIN_RECORD_BYTES.items():
+        path = model_dir / name
+        if not path.is_file():
+            continue
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            header = f.read(8)
+        count = int.from_bytes(header, "little") if len(header) == 8 else None
+        if count is None or 8 + count * record > size:
+            raise DgclocError(f"truncated or not a COLMAP {name} ({size} bytes cannot hold "
+                              f"{'its header' if count is None else f'{count} records'})",
+                              path)
 
 
 def mutual_nearest_neighbours(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,8 @@
 """7Scenes adapters (depth and SfM routes), the registry and the data check, on real frames."""
 
+import ast
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 from conftest import shared_path
 from rich.console import Console
 
+import dgcloc.datasets
 from dgcloc import features, pipeline
 from dgcloc.datasets import (
     DATASETS,
@@ -18,13 +21,13 @@ from dgcloc.datasets import (
     sevenscenes,
     write_generic_scene,
 )
-from dgcloc.datasets.nvm import ModelArrays
+from dgcloc.datasets.model_arrays import ModelArrays
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera, Rigid3d, camera_center, rotation_angle_deg
 from dgcloc.io.features import read_features
 from dgcloc.io.text import read_pairs, read_poses, read_query_list
-from dgcloc.localize import confs
 from dgcloc.matchers.sift_nn import SiftNNConfig, match_descriptors
+from dgcloc.pnp import confs
 from dgcloc.scene_map import build_map, read_model
 
 STAIRS = ("data", "real", "7scenes_stairs_kapture")
@@ -117,7 +120,7 @@ def test_depth_points_sit_exactly_on_their_own_keypoints(stairs):
     np.testing.assert_array_equal(smap.track_image, obs_image)
     np.testing.assert_array_equal(smap.obs_point, np.arange(smap.num_points))
     assert len(np.unique(smap.point_ids)) == smap.num_points
-    assert not smap.obs_align_error.any() and not smap.covisibility().any()
+    assert not smap.obs_align_error.any() and smap.covisibility().nnz == 0
     for i, name in enumerate(smap.image_names):
         feats = read_features(feature_path, name, with_descriptors=False)
         kp_idx, pt_idx = smap.observations(i)
@@ -406,6 +409,19 @@ def test_registry_and_routes(tmp_path):
     with pytest.raises(DgclocError, match="scene folder 'stairs' not found"):
         prepare_scene("7scenes", "stairs", tmp_path, tmp_path, route="depth")
 
+
+
+def test_no_dataset_module_imports_from_the_package_init():
+    """``datasets/__init__`` imports every module of the package to re-export their names; a
+    module taking a name from it (not a submodule) would close an import cycle."""
+    package = Path(dgcloc.datasets.__file__).parent
+    submodules = {path.stem for path in package.glob("*.py")} - {"__init__"}
+    for path in package.glob("*.py"):
+        if path.name == "__init__.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module is None:
+                assert {alias.name for alias in node.names} <= submodules, path.name
 
 def test_data_check_reports_an_incomplete_copy(tmp_path):
     src = stairs_root()

@@ -9,14 +9,8 @@ from conftest import shared_path
 from test_datasets import grid_model, stairs_frames, stairs_root
 
 from dgcloc.datasets import cambridge, check, prepare_scene, write_generic_scene
-from dgcloc.datasets.nvm import (
-    ModelArrays,
-    import_nvm,
-    nvm_to_model,
-    read_nvm,
-    scale_camera,
-    write_nvm,
-)
+from dgcloc.datasets.model_arrays import ModelArrays, scale_camera
+from dgcloc.datasets.nvm import import_nvm, nvm_to_model, read_nvm, write_nvm
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera
 from dgcloc.io.text import read_query_list

@@ -55,6 +55,32 @@ def test_cam_from_world_direction_and_centre(rng):
     )
 
 
+def test_from_matrix_snaps_onto_so3(rng):
+    rotation, t = random_rotation(rng), rng.normal(size=3)
+    noisy = rotation + 1e-4 * rng.normal(size=(3, 3))  # a text pose.txt's precision
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[:3, 3] = noisy, t
+    pose = Rigid3d.from_matrix(matrix)
+    np.testing.assert_allclose(pose.rotation @ pose.rotation.T, np.eye(3), atol=1e-14)
+    assert np.linalg.det(pose.rotation) == pytest.approx(1.0, abs=1e-14)
+    np.testing.assert_allclose(pose.rotation, rotation, atol=1e-3)
+    np.testing.assert_array_equal(pose.translation, t)
+    # The nearest rotation: the polar factor of the SVD, closer than the true rotation.
+    assert np.linalg.norm(pose.rotation - noisy) <= np.linalg.norm(rotation - noisy)
+    np.testing.assert_allclose(pose.inverse().transform(pose.transform(t)), t, atol=1e-12)
+    # 3x4 works the same; snap=False keeps R as given; the input is not aliased.
+    np.testing.assert_array_equal(Rigid3d.from_matrix(matrix[:3]).rotation, pose.rotation)
+    raw = Rigid3d.from_matrix(matrix, snap=False)
+    np.testing.assert_array_equal(raw.rotation, noisy)
+    matrix[:3, 3] = 0
+    np.testing.assert_array_equal(raw.translation, t)
+    # A reflection becomes the nearest proper rotation (det +1), never a mirror.
+    mirror = Rigid3d.from_matrix(np.c_[np.diag([1.0, 1.0, -1.0]), np.zeros(3)])
+    assert np.linalg.det(mirror.rotation) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="3x4 or 4x4"):
+        Rigid3d.from_matrix(np.eye(3))
+
+
 def test_rotation_angle():
     a = Rigid3d()
     b = Rigid3d.from_quat_wxyz([np.cos(np.radians(5)), 0, np.sin(np.radians(5)), 0], [0, 0, 0])

@@ -6,7 +6,9 @@ from conftest import shared_path
 
 from dgcloc import features, scene_map
 from dgcloc.errors import DgclocError
+from dgcloc.geometry import Camera
 from dgcloc.io.features import read_features
+from dgcloc.pairs import covisibility_pairs
 from dgcloc.scene_map import SceneMap, mutual_nearest_neighbours
 
 
@@ -22,7 +24,7 @@ def test_leave_one_out_drops_observations_and_short_tracks():
     np.testing.assert_array_equal(loo.obs_align_error, [3, 5, 6, 7])
     np.testing.assert_array_equal(loo.xyz, toy_map().xyz[[0, 2]])
     assert loo.n_model_observations == 4
-    np.testing.assert_array_equal(loo.covisibility(), [[0, 2], [2, 0]])
+    np.testing.assert_array_equal(loo.covisibility().toarray(), [[0, 2], [2, 0]])
 
 
 def test_map_h5_round_trip(tmp_path):
@@ -85,3 +87,76 @@ def test_build_map_on_real_colmap_model(tmp_path):
     # 01.jpg is excluded: its observations are gone from the tracks.
     assert m.n_model_observations < sum(len(p.track.elements) for p in rec.points3D.values())
     np.testing.assert_array_equal(m.rgb[0], rec.points3D[int(m.point_ids[0])].color)
+
+
+def tracks_map(track_lengths: np.ndarray, track_image: np.ndarray, n_images: int) -> SceneMap:
+    """A map that has only tracks (no keypoint observations): all covisibility reads."""
+    n_points = len(track_lengths)
+    cam = Camera("PINHOLE", 100, 100, (50, 50, 50, 50))
+    return SceneMap(
+        point_ids=np.arange(n_points), xyz=np.zeros((n_points, 3)),
+        rgb=np.zeros((n_points, 3), np.uint8), track_offsets=scene_map._csr(track_lengths),
+        track_image=track_image, image_names=[f"{i}.jpg" for i in range(n_images)],
+        cameras=[cam] * n_images, cam_from_world_q=np.tile([1.0, 0, 0, 0], (n_images, 1)),
+        cam_from_world_t=np.zeros((n_images, 3)), obs_offsets=np.zeros(n_images + 1, np.int64),
+        obs_keypoint=np.zeros(0, np.int64), obs_point=np.zeros(0, np.int64),
+        obs_align_error=np.zeros(0, np.float32), n_model_observations=len(track_image))
+
+
+def dense_covisibility(m: SceneMap) -> np.ndarray:
+    """The former dense computation, kept here as the reference."""
+    incidence = np.zeros((m.num_images, m.num_points), np.float32)
+    incidence[m.track_image, np.repeat(np.arange(m.num_points), np.diff(m.track_offsets))] = 1
+    covis = incidence @ incidence.T
+    np.fill_diagonal(covis, 0)
+    return covis.astype(np.int64)
+
+
+def sparse_nbytes(matrix) -> int:
+    return matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes
+
+
+def test_sparse_covisibility_matches_the_dense_reference():
+    rng = np.random.default_rng(3)
+    lengths = rng.integers(0, 6, 300)  # empty tracks too
+    track_image = rng.integers(0, 40, lengths.sum())  # may list an image twice in a track
+    m = tracks_map(lengths, track_image, 40)  # some images see no point
+    covis = m.covisibility()
+    np.testing.assert_array_equal(covis.toarray(), dense_covisibility(m))
+    assert covis.dtype == np.int64 and covis.has_sorted_indices
+    assert np.all(covis.data > 0) and not covis.diagonal().any()
+    for loo in (toy_map(), toy_map().without_images(["a"])):
+        np.testing.assert_array_equal(loo.covisibility().toarray(), dense_covisibility(loo))
+    np.testing.assert_array_equal(toy_map().incidence().toarray(),
+                                  [[1, 1, 0, 1], [1, 1, 1, 0], [1, 0, 1, 1]])
+
+
+def test_aachen_sized_covisibility_takes_memory_of_the_observations():
+    """5,000 images × 1.5 M points: a dense image × point matrix would be 30 GB (float32);
+    the sparse one grows with the 400 k track entries, the covisibility with the pairs."""
+    n_images, n_points, n_seen = 5000, 1_500_000, 200_000
+    rng = np.random.default_rng(0)
+    first = rng.integers(0, n_images, n_seen)
+    second = (first + rng.integers(1, n_images, n_seen)) % n_images
+    lengths = np.r_[np.full(n_seen, 2), np.zeros(n_points - n_seen, np.int64)]
+    m = tracks_map(lengths, np.c_[first, second].ravel(), n_images)
+    entries = len(m.track_image)
+    incidence = m.incidence()
+    assert incidence.shape == (n_images, n_points) and incidence.nnz == entries
+    assert sparse_nbytes(incidence) <= 16 * entries + 8 * (n_images + 1)
+    covis = m.covisibility()
+    pairs = int((lengths * (lengths - 1)).sum())  # ordered pairs of images sharing a point
+    assert covis.shape == (n_images, n_images) and covis.sum() == pairs
+    assert sparse_nbytes(covis) <= 16 * pairs + 8 * (n_images + 1)
+
+
+def test_covisibility_pairs_rank_as_the_dense_matrix():
+    """Most shared points first, ties by image order, images sharing none left out."""
+    rng = np.random.default_rng(5)
+    lengths = rng.integers(0, 5, 200)
+    m = tracks_map(lengths, rng.integers(0, 25, lengths.sum()), 25)
+    dense = dense_covisibility(m)
+    for topk in (1, 4, 30):
+        expected = {name: [m.image_names[j] for j in np.argsort(-dense[i], kind="stable")[:topk]
+                           if dense[i, j] > 0] for i, name in enumerate(m.image_names)}
+        assert covisibility_pairs(m, topk) == expected

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from dgcloc.demo import DEMO_IMAGES
+from dgcloc.errors import DgclocError
 from dgcloc.model import load_matcher
 from dgcloc.training.cache import main as build_cache
 from dgcloc.training.trainer import TrainConfig, Trainer
@@ -107,8 +108,6 @@ def test_best_checkpoint_follows_the_chosen_validation_metric(tmp_path, caches, 
 
 
 def test_select_by_is_checked(tmp_path, caches):
-    from dgcloc.errors import DgclocError
-
     with pytest.raises(DgclocError, match="select_by"):
         config(tmp_path, caches, select_by="auc@3")
 
@@ -140,3 +139,24 @@ def test_weights_export_gives_the_trained_model(tmp_path, caches):
                 torch.testing.assert_close(loaded[name], value, rtol=1e-3, atol=1e-3)
             else:
                 assert torch.equal(loaded[name], value), name
+
+
+def test_fine_tune_from_weights_with_frozen_modules(tmp_path, caches):
+    """init_weights starts from given weights; frozen modules keep them, the rest moves; the
+    balanced loss trains too."""
+    from dgcloc import DEFAULT_WEIGHTS
+
+    start = load_matcher(DEFAULT_WEIGHTS).state_dict()
+    trainer = Trainer(config(tmp_path, caches, max_steps=2, val_caches=[], model={},
+                             init_weights=str(DEFAULT_WEIGHTS), loss="balanced",
+                             freeze=["pos_encoder", "color_encoder"]))
+    trainer.fit(progress=False)
+    after = trainer.model.state_dict()
+    frozen = [k for k in start if k.startswith(("pos_encoder.", "color_encoder."))]
+    assert frozen and all(torch.equal(after[k], start[k]) for k in frozen)
+    assert any(not torch.equal(after[k], start[k]) for k in start if k not in frozen)
+    with pytest.raises(DgclocError, match="no module 'nope'"):
+        Trainer(config(tmp_path, caches, val_caches=[], init_weights=str(DEFAULT_WEIGHTS),
+                       freeze=["nope"]))
+    with pytest.raises(DgclocError, match="either init_weights or model"):
+        TrainConfig(init_weights=str(DEFAULT_WEIGHTS), model={"use_color": False})

@@ -15,12 +15,14 @@ import pytest
 import torch
 from conftest import shared_path
 
+from dgcloc.datasets import rgbd, sevenscenes
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera, Rigid3d
-from dgcloc.training import cache, rgbd_samples, sfm_samples
+from dgcloc.model.losses import assignment_mask
+from dgcloc.training import cache, cache_format, datasets, rgbd_samples, sfm_samples, trainer
+from dgcloc.training.pair_selection import PairSelection
 from dgcloc.training.samples import (
     MatchingSample,
-    assignment_mask,
     classifier_labels,
     control_outliers,
     ground_truth_pairs,
@@ -73,7 +75,7 @@ def test_ground_truth_uses_the_query_pose():
 
 def test_assignment_mask_hand_built():
     # M = 3, N = 4; GT (0, 2), (2, 0); 3D point 1 and 2D points 1, 3 unmatched.
-    mask = assignment_mask(np.array([[0, 2], [2, 0]]), 3, 4)
+    mask = assignment_mask(torch.tensor([[0, 2], [2, 0]]), 3, 4).numpy()
     expected = np.zeros((4, 5), bool)
     expected[0, 2] = expected[2, 0] = True
     expected[1, 4] = True  # unmatched 3D → dustbin column
@@ -89,6 +91,13 @@ def test_classifier_labels_threshold_and_behind():
     # errors: 0.005 (<0.01) · 0.02 · behind camera · 0.095
     labels = classifier_labels(candidates, bearings, xyz, Rigid3d())
     np.testing.assert_array_equal(labels, [True, False, False, False])
+    # The trainer labels a to_tensors item's candidates with the same function.
+    item = {"pts2d": torch.tensor(bearings, dtype=torch.float32),
+            "xyz3d": torch.from_numpy(xyz), "query_R": torch.eye(3, dtype=torch.float64),
+            "query_t": torch.zeros(3, dtype=torch.float64)}
+    got = trainer.candidate_labels(item, torch.from_numpy(candidates))
+    assert got.dtype == torch.float32 and got.tolist() == [1.0, 0.0, 0.0, 0.0]
+    assert trainer.candidate_labels(item, torch.zeros((0, 2), dtype=torch.int64)).shape == (0,)
 
 
 # ---------------------------------------------------------------- §1.7 outlier control
@@ -191,11 +200,17 @@ def test_select_pairs_follows_megadepth_rules():
     ov = np.array([[-1, 0.5, 0.4, 0.1], [0.36, -1, 0.2, 0.9], [0.3, 0.2, -1, 0.1],
                    [0.1, 1.0, 0.35, -1]])
     # Partners in [0.35, 1]: 0 → {1, 2}, 1 → {0, 3}, 2 → {}, 3 → {1, 2}.
-    pairs = sfm_samples.select_pairs(ov, min_partners=2, db_per_query=2)
+    pairs = PairSelection(min_partners=2, db_per_query=2).select(ov)
     assert sorted(pairs) == [(0, 1), (0, 2), (1, 0), (1, 3), (3, 1), (3, 2)]
-    assert len(sfm_samples.select_pairs(ov, min_partners=3)) == 0
-    top1 = sfm_samples.select_pairs(ov, min_partners=1, db_per_query=1, max_queries=2)
+    assert len(PairSelection(min_partners=3).select(ov)) == 0
+    top1 = PairSelection(min_partners=1, db_per_query=1, max_queries=2).select(ov)
     assert len(top1) == 2 and len({q for q, _ in top1}) == 2
+    # Both sources' configs are pair selections: same fields, same draw.
+    sfm = sfm_samples.SfmSampleConfig(min_partners=2, db_per_query=2)
+    rgbd_config = rgbd_samples.RgbdSampleConfig(min_partners=2, db_per_query=2)
+    assert sfm.select(ov) == rgbd_config.select(ov) == pairs
+    assert (sfm_samples.SfmSampleConfig().min_partners,
+            rgbd_samples.RgbdSampleConfig().min_partners) == (3, 1)
 
 
 def test_sfm_samples_on_real_model(maupertuis, maupertuis_source):
@@ -291,20 +306,30 @@ def test_megadepth_bad_inputs(tmp_path, maupertuis):
     np.savez(tmp_path / "scene_info" / "0000.npz", image_paths=np.array(["a.jpg"]))
     with pytest.raises(DgclocError, match=r"0000.npz: scene info lacks"):
         sfm_samples.SfmScene.from_megadepth(tmp_path, "0000")
-    bad = tmp_path / "points3D.bin"
-    bad.write_bytes(b"\x05\x00\x00\x00\x00\x00\x00\x00\x01")
-    with pytest.raises(DgclocError, match="points3D.bin: truncated"):
-        sfm_samples.read_points3d_bin(bad)
-    ids, xyz, rgb = sfm_samples.read_points3d_bin(
-        _written(tmp_path, pycolmap.Reconstruction(root / "reconstruction")))
-    assert len(ids) == 1039 and (np.diff(ids) > 0).all() and rgb.dtype == np.uint8
+    md = tmp_path / "md"
+    write_megadepth(md, root / "images", pycolmap.Reconstruction(root / "reconstruction"))
+    sparse = md / "Undistorted_SfM" / "0000" / "sparse"
+    shutil.move(sparse, tmp_path / "sparse")
+    with pytest.raises(DgclocError, match="md: no sparse/ COLMAP model for scene 0000"):
+        sfm_samples.SfmScene.from_megadepth(md, "0000", trust_pickle=True)
+    shutil.move(tmp_path / "sparse", sparse)
+    points = sparse / "points3D.bin"
+    points.write_bytes(points.read_bytes()[:1000])  # truncated
+    with pytest.raises(DgclocError, match=r"points3D.bin: truncated or not a COLMAP") as info:
+        sfm_samples.SfmScene.from_megadepth(md, "0000", trust_pickle=True)
+    assert "\n" not in str(info.value)
 
 
-def _written(tmp_path, rec):
-    out = tmp_path / "model"
-    out.mkdir()
-    rec.write(out)
-    return out / "points3D.bin"
+def test_model_points_are_sorted_arrays(maupertuis):
+    root, scene = maupertuis
+    rec = pycolmap.Reconstruction(root / "reconstruction")
+    ids, xyz, rgb = sfm_samples.model_points(rec)
+    assert len(ids) == 1039 and (np.diff(ids) > 0).all()
+    assert xyz.shape == (1039, 3) and rgb.shape == (1039, 3) and rgb.dtype == np.uint8
+    k = len(ids) // 2
+    np.testing.assert_array_equal(xyz[k], rec.points3D[int(ids[k])].xyz)
+    np.testing.assert_array_equal(rgb[k], rec.points3D[int(ids[k])].color)
+    np.testing.assert_array_equal(ids, scene.point_ids)
 
 
 def test_sfm_bad_inputs(tmp_path):
@@ -320,20 +345,30 @@ def test_sfm_bad_inputs(tmp_path):
 @pytest.fixture(scope="module")
 def stairs():
     root = shared_path("data", "real", "7scenes_stairs_kapture")
-    return rgbd_samples.RgbdSource(rgbd_samples.read_7scenes(root))
+    return rgbd_samples.RgbdSource(sevenscenes.scene_frames(root))
 
 
 def test_7scenes_reader(stairs):
     frames = stairs.frames
     assert len(frames) == 12 and frames[0].name == "seq-01/frame-000000.color.jpg"
-    assert frames[0].color_camera.params == (525.0, 525.0, 310.0, 234.0)
+    root = frames[0].color_path.parents[1]
+    assert frames[0].calibration == rgbd.GOMATCH_7SCENES and frames[0].scene == root.name
+    # GoMatch's (310, 234) in the keypoint convention is COLMAP's (310.5, 234.5).
+    assert frames[0].calibration.color_camera().params == (525.0, 525.0, 310.5, 234.5)
     # pose.txt is camera→world: the stored cam_from_world maps the centre to the origin.
     m = np.loadtxt(frames[0].color_path.parent / "frame-000000.pose.txt")
     np.testing.assert_allclose(frames[0].cam_from_world.origin_of_source, m[:3, 3])
-    depth = rgbd_samples.read_depth(frames[3])  # seq-02 has 65535 pixels: filtered, like 0
+    depth = rgbd_samples.frame_depth(frames[3])  # seq-02 has 65535 pixels: filtered, like 0
     raw = cv2.imread(str(frames[3].depth_path), cv2.IMREAD_UNCHANGED)
     assert (raw == 65535).any() and (depth[raw == 65535] == 0).all()
     assert depth.max() <= 10 and depth[raw == 1615].max() == pytest.approx(1.615)
+    # The benchmark's depth route reads the same frames.
+    inputs = sevenscenes.prepare_depth(root.parent, root.name)
+    db = [f for f in frames if f.name in inputs.db_names]
+    assert len(db) == 6
+    for f in frames:
+        if f.name in inputs.gt:
+            np.testing.assert_array_equal(inputs.gt[f.name].rotation, f.cam_from_world.rotation)
 
 
 def test_rgbd_samples_on_real_stairs(stairs):
@@ -343,7 +378,7 @@ def test_rgbd_samples_on_real_stairs(stairs):
     samples = [stairs.sample(i) for i in range(len(stairs))]
     assert all(s is not None and s.num_2d <= 1024 and 100 < s.num_3d <= 1024 for s in samples)
     # This excerpt is 2.5 kB JPEGs with unregistered depth: few keypoints repeat to 0.5 px
-    # (0.001 · f), so GT is sparse (55 matches over 12 pairs here), but found.
+    # (0.001 · f), so GT is sparse (58 matches over 12 pairs here), but found.
     assert sum(s.num_gt for s in samples) > 20 and sum(s.num_gt > 0 for s in samples) >= 3
     # Self-pair: the back-projection is exact, every 3D point is a GT match of its keypoint.
     self_pair = rgbd_samples.RgbdSource(stairs.frames, stairs.config, pairs=[(4, 4)])
@@ -363,7 +398,7 @@ def test_rgbd_pairs_file_and_bad_input(tmp_path, stairs):
     with pytest.raises(DgclocError, match=r"pairs.txt: line 1"):
         rgbd_samples.RgbdSource.from_pairs_file(stairs.frames, pairs)
     with pytest.raises(DgclocError, match="no seq-"):
-        rgbd_samples.read_7scenes(tmp_path)
+        sevenscenes.scene_frames(tmp_path)
 
 
 def test_scannet_reader(tmp_path):
@@ -380,12 +415,15 @@ def test_scannet_reader(tmp_path):
     np.savetxt(scene / "intrinsic" / "intrinsic_depth.txt", np.diag([30.0, 30.0, 1, 1]))
     frames = rgbd_samples.read_scannet(scene)
     assert [f.name for f in frames] == ["scene0000_00/color/0.jpg", "scene0000_00/color/2.jpg"]
-    assert frames[0].color_camera.params == (60.0, 60.0, 32.0, 24.0)
-    assert (frames[0].depth_camera.width, frames[0].depth_camera.height) == (32, 24)
-    assert rgbd_samples.read_depth(frames[0]).max() == pytest.approx(1.5)
+    calib = frames[0].calibration
+    # ScanNet's K is in the keypoint convention too: COLMAP's principal point is + 0.5.
+    assert (calib.color_focal, calib.color_pp) == ((60.0, 60.0), (32.0, 24.0))
+    assert calib.color_camera().params == (60.0, 60.0, 32.5, 24.5)
+    assert (calib.width, calib.height, calib.depth_width, calib.depth_height) == (64, 48, 32, 24)
+    assert rgbd_samples.frame_depth(frames[0]).max() == pytest.approx(1.5)
     cv2.imwrite(str(scene / "depth" / "0.png"), np.zeros((24, 32, 3), np.uint8))
-    with pytest.raises(DgclocError, match="0.png: cannot read depth map"):
-        rgbd_samples.read_depth(frames[0])
+    with pytest.raises(DgclocError, match="0.png: depth map must be single-channel 16-bit"):
+        rgbd_samples.frame_depth(frames[0])
 
 
 # ---------------------------------------------------------------- cache and datasets
@@ -428,8 +466,8 @@ def toy_samples(n=6):
 
 def test_write_and_read_samples_roundtrip(tmp_path):
     samples = toy_samples(3)
-    path = cache.write_samples(tmp_path / "s.h5", samples)
-    back = cache.read_samples(path)
+    path = cache_format.write_samples(tmp_path / "s.h5", samples)
+    back = cache_format.read_samples(path)
     assert len(back) == 3 and all(a.equals(b) for a, b in zip(samples, back, strict=True))
     assert back[0].query_camera == CAM
     assert not list(tmp_path.glob(".*tmp"))
@@ -438,7 +476,7 @@ def test_write_and_read_samples_roundtrip(tmp_path):
 def test_build_cache_resume_extend_and_refuse(tmp_path):
     samples = toy_samples(6)
     full = cache.build_cache(ListSource(samples), tmp_path / "full.h5", seed=1, progress=False)
-    ref = cache.read_samples(full)
+    ref = cache_format.read_samples(full)
     assert [s.name for s in ref] == ["toy0-1", "toy1-1", "toy3-1", "toy4-1", "toy5-1"]
 
     out = tmp_path / "c.h5"
@@ -447,23 +485,23 @@ def test_build_cache_resume_extend_and_refuse(tmp_path):
     assert not out.exists() and (tmp_path / ".c.h5.partial").exists()
     cache.build_cache(ListSource(samples), out, seed=1, progress=False)  # resumes
     assert not (tmp_path / ".c.h5.partial").exists()
-    assert all(a.equals(b) for a, b in zip(ref, cache.read_samples(out), strict=True))
+    assert all(a.equals(b) for a, b in zip(ref, cache_format.read_samples(out), strict=True))
 
     part = tmp_path / "part.h5"
     cache.build_cache(ListSource(samples), part, n=2, seed=1, progress=False)
-    assert len(cache.SampleCache(part)) == 2
+    assert len(cache_format.SampleCache(part)) == 2
     cache.build_cache(ListSource(samples), part, n=4, seed=1, progress=False)  # extends
-    assert [s.name for s in cache.read_samples(part)] == [s.name for s in ref[:4]]
+    assert [s.name for s in cache_format.read_samples(part)] == [s.name for s in ref[:4]]
 
     with pytest.raises(DgclocError, match="another source or seed"):
         cache.build_cache(ListSource(samples), part, n=5, seed=2, progress=False)
     cache.build_cache(ListSource(samples), part, n=1, seed=2, progress=False, overwrite=True)
-    assert cache.read_samples(part)[0].name == "toy0-2"
+    assert cache_format.read_samples(part)[0].name == "toy0-2"
 
 
 def test_build_cache_resumes_after_the_process_is_killed(tmp_path):
     samples = toy_samples(6)
-    ref = cache.read_samples(
+    ref = cache_format.read_samples(
         cache.build_cache(ListSource(samples), tmp_path / "full.h5", seed=1, progress=False))
     out = tmp_path / "c.h5"
     killed = multiprocessing.get_context("fork").Process(
@@ -473,7 +511,7 @@ def test_build_cache_resumes_after_the_process_is_killed(tmp_path):
     killed.join()
     assert killed.exitcode == 3 and (tmp_path / ".c.h5.partial").exists()
     cache.build_cache(ListSource(samples), out, seed=1, progress=False)  # resumes
-    assert all(a.equals(b) for a, b in zip(ref, cache.read_samples(out), strict=True))
+    assert all(a.equals(b) for a, b in zip(ref, cache_format.read_samples(out), strict=True))
 
 
 def test_build_cache_unreadable_partial_says_how_to_start_afresh(tmp_path):
@@ -489,19 +527,19 @@ def test_cache_bad_files(tmp_path):
     with h5py.File(tmp_path / "x.h5", "w") as fd:
         fd["a"] = 1
     with pytest.raises(DgclocError, match="x.h5: not a dgcloc training-sample cache"):
-        cache.SampleCache(tmp_path / "x.h5")
-    path = cache.write_samples(tmp_path / "s.h5", toy_samples(1))
+        cache_format.SampleCache(tmp_path / "x.h5")
+    path = cache_format.write_samples(tmp_path / "s.h5", toy_samples(1))
     with h5py.File(path, "a") as fd:
         del fd["samples/00000000/gt_pairs"]
     with pytest.raises(DgclocError, match=r"s.h5: corrupt sample /samples/00000000"):
-        cache.read_samples(path)
+        cache_format.read_samples(path)
     with pytest.raises(DgclocError, match="file not found"):
-        cache.SampleCache(tmp_path / "none.h5")
+        cache_format.SampleCache(tmp_path / "none.h5")
 
 
 def test_cached_dataset_outlier_control_per_epoch(tmp_path):
-    path = cache.write_samples(tmp_path / "s.h5", toy_samples(3))
-    ds = cache.CachedSampleDataset(path, (0.5, 0.5), (100, 1024), seed=0)
+    path = cache_format.write_samples(tmp_path / "s.h5", toy_samples(3))
+    ds = datasets.CachedSampleDataset(path, (0.5, 0.5), (100, 1024), seed=0)
     first = ds.sample(1)
     # n_i = 200, n_o2 = 101, n_o3 = 220 → n_i = n_o = 101 per side.
     assert (first.num_2d, first.num_3d, first.num_gt) == (202, 202, 101)
@@ -509,18 +547,18 @@ def test_cached_dataset_outlier_control_per_epoch(tmp_path):
     ds.set_epoch(1)
     assert not first.equals(ds.sample(1))
     ds.set_epoch(0)
-    loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=cache.collate_samples)
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=datasets.collate_samples)
     batches = list(loader)
     assert [len(b) for b in batches] == [2, 1]
     assert torch.equal(batches[0][1]["pts2d"], to_tensors(first)["pts2d"])
     assert batches[0][0]["name"] == "toy0"
-    raw = cache.CachedSampleDataset(path, None)
+    raw = datasets.CachedSampleDataset(path, None)
     assert raw.sample(0).equals(toy_samples(1)[0])
 
 
 def test_synthetic_dataset_varies_by_epoch():
     src = ListSource(toy_samples(4))
-    ds = cache.SyntheticDataset(src, length=2, seed=5, outlier_rate=None)
+    ds = datasets.SyntheticDataset(src, length=2, seed=5, outlier_rate=None)
     assert ds.sample(1).name == "toy1-5"
     ds.set_epoch(1)
     assert ds.sample(1).name == "toy3-5" and ds[0] is None  # index 2 is skipped
@@ -531,7 +569,7 @@ def test_synthetic_dataset_varies_by_epoch():
 def test_main_builds_an_rgbd_cache(tmp_path):
     root = shared_path("data", "real", "7scenes_stairs_kapture")
     out = cache.main("rgbd", tmp_path / "rgbd.h5", n=3, rgbd=[root], progress=False)
-    c = cache.SampleCache(out)
+    c = cache_format.SampleCache(out)
     assert len(c) == 3 and c.source["kind"] == "rgbd"
     with pytest.raises(DgclocError, match="unknown sample source"):
         cache.main("nope", tmp_path / "x.h5")

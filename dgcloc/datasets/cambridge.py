@@ -19,17 +19,16 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
 from ..io.text import pair_file, read_pairs
-from .nvm import ModelArrays, image_size, nvm_to_model, read_nvm, scale_camera
-
-if TYPE_CHECKING:
-    from . import SceneInputs
+from .base import BENCHMARK_PROTOCOLS, SceneInputs
+from .model_arrays import ModelArrays, image_size, scale_camera
+from .nvm import nvm_to_model, read_nvm
 
 SCENES = ("KingsCollege", "OldHospital", "ShopFacade", "StMarysChurch", "GreatCourt")
 # GoMatch / DGC-GNN evaluate these four (split keys kings, old, shop, stmarys).
@@ -141,8 +140,6 @@ def prepare_sfm(
     choice); ``reference="nvm"`` builds the db model from ``reconstruction.nvm`` minus the
     queries instead of ``model_train``. ``size`` skips reading image headers (1920×1080).
     """
-    from . import PROTOCOLS, SceneInputs  # at call time: the package imports this module
-
     scene_dir = Path(root) / scene
     if not scene_dir.is_dir():
         raise DgclocError(f"Cambridge scene folder {scene!r} not found", root)
@@ -197,5 +194,6 @@ def prepare_sfm(
     return SceneInputs(
         dataset="cambridge", scene=scene, route="sfm", images=scene_dir, queries=queries,
         gt=gt_poses, db_names=list(model.image_names), pairs=pairs,
-        protocol=PROTOCOLS[("cambridge", "sfm")], sfm=sfm, name_style=NAME_STYLE, notes=notes,
+        protocol=BENCHMARK_PROTOCOLS[("cambridge", "sfm")], sfm=sfm, name_style=NAME_STYLE,
+        notes=notes,
     )

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from ..errors import DgclocError
 from . import cambridge, sevenscenes
+from .registry import DATASETS
 
 MSR_7SCENES = ("7-Scenes (Microsoft Research, RGB-D Dataset 7-Scenes project page): "
                "<scene>.zip, then unzip seq-XX.zip inside")
@@ -153,8 +154,6 @@ def check_dataset(dataset: str, root: Path, scenes: Iterable[str] | None = None
     root = Path(root)
     if not root.is_dir():
         raise DgclocError("dataset root not found", root)
-    from . import DATASETS
-
     names = [DATASETS[dataset].scene(s) for s in scenes] if scenes else list(all_scenes)
     return [status for scene in names for status in check(root, scene)]
 

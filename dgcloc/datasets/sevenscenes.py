@@ -16,6 +16,10 @@ with lines ``sequence1``. Image names are ``seq-XX/frame-XXXXXX.color.<ext>`` re
 * **Depth (GoMatch)**: queries = test-split frames, db = train-split frames (or the frames
   of a DenseVLAD pair file), ground truth = ``pose.txt``, and the map from depth
   (:mod:`dgcloc.datasets.rgbd`).
+
+:func:`read_frames` / :func:`scene_frames` are the one 7Scenes frame reader: the depth route
+and the RGB-D training samples (:mod:`dgcloc.training.rgbd_samples`) both read their frames,
+poses and calibration through them.
 """
 
 from __future__ import annotations
@@ -24,19 +28,22 @@ import re
 from collections.abc import Iterable
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
-
-import numpy as np
+from typing import Literal
 
 from ..errors import DgclocError
-from ..geometry import Camera, Rigid3d, rotmat_to_quat_wxyz
+from ..geometry import Camera
 from ..io.atomic import write_text_atomic
 from ..io.text import pair_file, read_pairs
-from .nvm import ModelArrays
-from .rgbd import CENTRED_7SCENES, GOMATCH_7SCENES, RGBDCalibration, RGBDFrame, build_depth_map
-
-if TYPE_CHECKING:
-    from . import SceneInputs
+from .base import BENCHMARK_PROTOCOLS, SceneInputs
+from .model_arrays import ModelArrays
+from .rgbd import (
+    CENTRED_7SCENES,
+    GOMATCH_7SCENES,
+    RGBDCalibration,
+    RGBDFrame,
+    build_depth_map,
+    read_pose,
+)
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 SFM_DIR = "7scenes_sfm_triangulated"
@@ -98,34 +105,41 @@ def frame_file(scene_dir: Path, name: str, kind: Literal["depth", "pose"]) -> Pa
     return Path(scene_dir) / f"{frame_key(name)}.{ext}"
 
 
-def rigid_from_matrix(matrix: np.ndarray) -> Rigid3d:
-    """A rigid transform from a 3×4/4×4 matrix, its rotation projected onto SO(3).
+def read_frames(
+    scene_dir: Path, names: Iterable[str], calibration: RGBDCalibration = GOMATCH_7SCENES
+) -> tuple[list[RGBDFrame], list[str]]:
+    """The RGB-D frames of colour-frame names (depth map and ``pose.txt`` beside each), and
+    the names left out because their ``pose.txt`` is not finite."""
+    scene_dir = Path(scene_dir)
+    frames, skipped = [], []
+    for name in names:
+        pose = read_pose(frame_file(scene_dir, name, "pose"))
+        if pose is None:
+            skipped.append(name)
+            continue
+        frames.append(RGBDFrame(name, scene_dir / name, frame_file(scene_dir, name, "depth"),
+                                pose, calibration, scene_dir.name))
+    return frames, skipped
 
-    7Scenes poses are orthonormal to ~1e-4 only; snapping them (and storing the result as
-    the quaternion that map.h5 keeps) makes back-projection and reprojection agree exactly.
-    """
-    u, _, vt = np.linalg.svd(matrix[:3, :3])
-    rotation = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
-    return Rigid3d.from_quat_wxyz(rotmat_to_quat_wxyz(rotation), matrix[:3, 3])
 
-
-def read_pose(path: Path) -> Rigid3d | None:
-    """``cam_from_world`` of a ``pose.txt`` (camera→world); None if it holds inf/nan."""
-    path = Path(path)
-    if not path.is_file():
-        raise DgclocError("pose file not found", path)
-    try:
-        matrix = np.array([[float(v) for v in line.split()]
-                           for line in path.read_text().splitlines() if line.strip()])
-    except ValueError:
-        raise DgclocError("pose file must hold a 4x4 matrix of numbers", path) from None
-    if matrix.shape != (4, 4):
-        raise DgclocError(f"pose file must hold a 4x4 matrix, got shape {matrix.shape}", path)
-    if not np.all(np.isfinite(matrix)):
-        return None
-    if not np.allclose(matrix[3], [0, 0, 0, 1]) or abs(np.linalg.det(matrix[:3, :3]) - 1) > 0.01:
-        raise DgclocError("pose is not a rigid camera-to-world matrix", path)
-    return rigid_from_matrix(matrix).inverse()
+def scene_frames(
+    scene_dir: Path, sequences: Iterable[str] | None = None,
+    calibration: RGBDCalibration = GOMATCH_7SCENES,
+) -> list[RGBDFrame]:
+    """Every frame of the scene's sequences (all ``seq-*`` folders unless ``sequences``), as
+    training reads them: a frame without a finite pose is an error, not a skip, so that the
+    frame list (and the pair indices into it) is the scene's."""
+    scene_dir = Path(scene_dir)
+    if not scene_dir.is_dir():
+        raise DgclocError("7Scenes scene folder not found", scene_dir)
+    if sequences is None:
+        sequences = sorted(p.name for p in scene_dir.glob("seq-*") if p.is_dir())
+        if not sequences:
+            raise DgclocError("no seq-XX sequence folders here", scene_dir)
+    frames, skipped = read_frames(scene_dir, list_frames(scene_dir, sequences), calibration)
+    if skipped:
+        raise DgclocError("pose is not finite", frame_file(scene_dir, skipped[0], "pose"))
+    return frames
 
 
 def resolve_names(names: Iterable[str], on_disk: Iterable[str], source: Path) -> dict[str, str]:
@@ -169,8 +183,6 @@ def prepare_depth(
     """GoMatch's depth route. With a pair file its queries and db frames are used (as
     ``process_scenes_retrieval`` does); otherwise the test and train splits, and
     ``pairs=None`` (the pipeline retrieves). With ``feature_path`` the map is built now."""
-    from . import PROTOCOLS, SceneInputs  # at call time: the package imports this module
-
     scene_dir = Path(root) / scene
     if not scene_dir.is_dir():
         raise DgclocError(f"7Scenes scene folder {scene!r} not found", root)
@@ -192,23 +204,15 @@ def prepare_depth(
         query_names, db_names = test, train
         notes.append("no DenseVLAD pair file: pairs=None (the pipeline retrieves)")
 
-    def pose_of(name: str) -> Rigid3d | None:
-        return read_pose(frame_file(scene_dir, name, "pose"))
-
     gt, skipped = {}, []
     for name in query_names:
-        pose = pose_of(name)
+        pose = read_pose(frame_file(scene_dir, name, "pose"))
         if pose is None:
             skipped.append(name)
         else:
             gt[name] = pose
-    frames = []
-    for name in db_names:
-        pose = pose_of(name)
-        if pose is None:
-            skipped.append(name)
-        else:
-            frames.append(RGBDFrame(name, frame_file(scene_dir, name, "depth"), pose))
+    frames, skipped_db = read_frames(scene_dir, db_names, calibration)
+    skipped += skipped_db
     if skipped:
         notes.append(f"{len(skipped)} frames skipped for a non-finite pose.txt "
                      f"(e.g. {skipped[0]})")
@@ -220,8 +224,8 @@ def prepare_depth(
     inputs = SceneInputs(
         dataset="7scenes", scene=scene, route="depth", images=scene_dir,
         queries={name: camera for name in gt}, gt=gt, db_names=[f.name for f in frames],
-        pairs=pairs, protocol=PROTOCOLS[("7scenes", "depth")],
-        map_builder=partial(_build, frames=frames, calibration=calibration, progress=progress),
+        pairs=pairs, protocol=BENCHMARK_PROTOCOLS[("7scenes", "depth")],
+        map_builder=partial(_build, frames=frames, progress=progress),
         name_style=NAME_STYLE, notes=notes,
     )
     if feature_path is not None:
@@ -269,8 +273,8 @@ def triangulate_scene(
     return output
 
 
-def _build(feature_path: Path, frames, calibration, progress):
-    return build_depth_map(frames, feature_path, calibration, progress=progress)
+def _build(feature_path: Path, frames: list[RGBDFrame], progress: bool):
+    return build_depth_map(frames, feature_path, progress=progress)
 
 
 def read_test_list(path: Path) -> list[str]:
@@ -297,8 +301,6 @@ def prepare_sfm(
 ) -> SceneInputs:
     """hloc's 7Scenes route: the reference model (SIFT model minus the test images) is
     written to ``<workdir>/reference_sfm``."""
-    from . import PROTOCOLS, SceneInputs  # at call time: the package imports this module
-
     scene_dir = Path(root) / scene
     sfm_dir = Path(sfm_dir) if sfm_dir is not None else Path(root) / SFM_DIR / scene / \
         "triangulated"
@@ -340,5 +342,6 @@ def prepare_sfm(
     return SceneInputs(
         dataset="7scenes", scene=scene, route="sfm", images=scene_dir, queries=queries,
         gt={n: poses[n] for n in test}, db_names=list(reference.image_names), pairs=pairs,
-        protocol=PROTOCOLS[("7scenes", "sfm")], sfm=sfm, name_style=NAME_STYLE, notes=notes,
+        protocol=BENCHMARK_PROTOCOLS[("7scenes", "sfm")], sfm=sfm, name_style=NAME_STYLE,
+        notes=notes,
     )

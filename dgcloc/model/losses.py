@@ -29,6 +29,28 @@ def ot_loss(log_scores: Tensor, mask: Tensor) -> Tensor:
     return -log_scores[mask].mean()
 
 
+def balanced_ot_loss(log_scores: Tensor, mask: Tensor) -> Tensor:
+    """0.5 · (−mean log P over the GT matches) + 0.5 · (−mean log P over the dustbin entries of
+    both sides, averaged together), as LightGlue / glue-factory train.
+
+    At localization's outlier ratios (85–95 % of the 2D side unmatched) more than 90 % of the
+    reference loss's terms are dustbin terms, so sending everything to the dustbins is a cheap
+    optimum; weighting the two kinds equally removes it. A sample without matches (or without
+    dustbin entries) is scored on the other kind alone.
+    """
+    m, n = log_scores.shape[0] - 1, log_scores.shape[1] - 1
+    positives = -log_scores[:m, :n][mask[:m, :n]]
+    dustbins = -torch.cat([log_scores[:m, n][mask[:m, n]], log_scores[m, :n][mask[m, :n]]])
+    if not len(positives):
+        return dustbins.mean()
+    if not len(dustbins):
+        return positives.mean()
+    return 0.5 * positives.mean() + 0.5 * dustbins.mean()
+
+
+OT_LOSSES = {"reference": ot_loss, "balanced": balanced_ot_loss}
+
+
 def classifier_loss(logits: Tensor, labels: Tensor) -> Tensor:
     """BCE over the candidates with positives weighted by N_neg / N_pos; 0 without positives."""
     labels = labels.to(logits.dtype)

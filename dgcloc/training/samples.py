@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..geometry import Camera, Rigid3d
+from ..model.losses import assignment_mask
 from ..scene_map import mutual_nearest_neighbours
 
 GT_THRESHOLD = 0.001  # spec §1.6, normalised coordinates (`inls2d_thres`)
@@ -158,21 +159,6 @@ def ground_truth_pairs(
     return pairs_from_bearings(keypoints2d, pixels, valid, threshold)
 
 
-def assignment_mask(gt_pairs: np.ndarray, num_3d: int, num_2d: int) -> np.ndarray:
-    """Boolean (M+1, N+1) OT target: GT pairs, dustbin column for unmatched 3D, dustbin
-    row for unmatched 2D, corner False (spec §1.6 step 5)."""
-    gt_pairs = np.asarray(gt_pairs, np.int64).reshape(-1, 2)
-    mask = np.zeros((num_3d + 1, num_2d + 1), dtype=bool)
-    mask[gt_pairs[:, 0], gt_pairs[:, 1]] = True
-    matched3 = np.zeros(num_3d, bool)
-    matched3[gt_pairs[:, 0]] = True
-    matched2 = np.zeros(num_2d, bool)
-    matched2[gt_pairs[:, 1]] = True
-    mask[np.flatnonzero(~matched3), num_2d] = True
-    mask[num_3d, np.flatnonzero(~matched2)] = True
-    return mask
-
-
 def classifier_labels(
     candidates: np.ndarray,
     bearings2d: np.ndarray,
@@ -181,7 +167,8 @@ def classifier_labels(
     threshold: float = CLASSIFIER_THRESHOLD,
 ) -> np.ndarray:
     """Labels of candidate matches (i3d, i2d): GT-pose reprojection error < ``threshold`` in
-    normalised coordinates (spec §3.1); points behind the query camera are negatives."""
+    normalised coordinates (spec §3.1); points behind the query camera are negatives. The
+    trainer labels the model's candidates with it at every step."""
     candidates = np.asarray(candidates, np.int64).reshape(-1, 2)
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     projected, valid = bearings_in_frame(query_cam_from_world, xyz[candidates[:, 0]])
@@ -267,7 +254,8 @@ def to_tensors(sample: MatchingSample) -> dict[str, torch.Tensor]:
     """Model inputs and targets of one sample as torch tensors.
 
     ``pts2d``/``pts3d`` (·, 2) and ``color2d``/``color3d`` (·, 3) in [-1, 1] (c/255·2−1, the
-    DGC-GNN code, spec §1.3) are float32; ``mask`` (M+1, N+1) bool; ``gt_pairs`` (G, 2) int64;
+    DGC-GNN code, spec §1.3) are float32; ``mask`` (M+1, N+1) bool, the loss's own OT target
+    (:func:`~dgcloc.model.losses.assignment_mask`); ``gt_pairs`` (G, 2) int64;
     ``xyz3d`` (M, 3), ``query_R`` (3, 3), ``query_t`` (3,) float64 for the classifier labels.
     """
     def colors(c: np.ndarray) -> torch.Tensor:
@@ -278,7 +266,7 @@ def to_tensors(sample: MatchingSample) -> dict[str, torch.Tensor]:
         "color2d": colors(sample.colors2d),
         "pts3d": torch.from_numpy(sample.bearings3d.astype(np.float32)),
         "color3d": colors(sample.colors3d),
-        "mask": torch.from_numpy(assignment_mask(sample.gt_pairs, sample.num_3d, sample.num_2d)),
+        "mask": assignment_mask(torch.from_numpy(sample.gt_pairs), sample.num_3d, sample.num_2d),
         "gt_pairs": torch.from_numpy(sample.gt_pairs.copy()),
         "xyz3d": torch.from_numpy(sample.xyz3d.copy()),
         "query_R": torch.from_numpy(sample.query_cam_from_world.rotation.copy()),

@@ -26,12 +26,11 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from ..errors import DgclocError
 from ..evaluation import matching_precision, reprojection_auc
+from ..geometry import Rigid3d
 from ..io.atomic import atomic_path, write_text_atomic
 from ..io.safe_load import first_line, load_torch_file
-from ..localize import confs as pnp_confs
-from ..localize import estimate_pose
-from ..model import DGCGNN, DGCGNNConfig, save_matcher
-from ..model.losses import classifier_loss, ot_loss
+from ..model import DGCGNN, MATCH_THRESHOLD, DGCGNNConfig, load_matcher, save_matcher
+from ..model.losses import OT_LOSSES, classifier_loss
 from ..options import (
     COUNT,
     NON_NEGATIVE_INT,
@@ -41,11 +40,11 @@ from ..options import (
     check_fields,
     check_number,
 )
-from .cache import CachedSampleDataset, SyntheticDataset, make_source
-from .samples import MatchingSample
-
-CLASSIFIER_LABEL_THRESHOLD = 0.01  # spec §3.1: reprojection error in normalised coordinates
-
+from ..pnp import confs as pnp_confs
+from ..pnp import estimate_pose
+from .cache import make_source
+from .datasets import CachedSampleDataset, SyntheticDataset
+from .samples import MatchingSample, classifier_labels
 
 SELECT_BY = ("loss", "auc@1", "auc@5", "auc@10", "precision")
 
@@ -61,10 +60,20 @@ class TrainConfig:
     synthetic_per_epoch: int = bounded(0, NON_NEGATIVE_INT, "synthetic_per_epoch")
     synthetic_textures: list[str] = field(default_factory=list)
     model: dict = field(default_factory=dict)  # DGCGNNConfig overrides
+    # Weights to start from (dgcloc's or the authors' format); their configuration is the
+    # model's, so ``model`` must then be empty. None: a fresh model seeded by ``seed``.
+    init_weights: str | None = None
+    # Parameters whose names start with one of these module names stay fixed
+    # (e.g. ["pos_encoder", "color_encoder"] adapts only the later layers).
+    freeze: list[str] = field(default_factory=list)
+    loss: str = "reference"  # OT loss: "reference" (spec §3.1) | "balanced" (LightGlue's)
     lr: float = bounded(1e-3, POSITIVE, "lr")
     batch_size: int = bounded(8, COUNT, "batch_size")
     epochs: int = bounded(50, COUNT, "epochs")
     max_steps: int | None = bounded(None, COUNT)
+    # Budget of training time (steps only, not validation); a resumed run counts the time
+    # its checkpoint already spent.
+    max_minutes: float | None = bounded(None, POSITIVE, "max_minutes")
     seed: int = bounded(93, NON_NEGATIVE_INT)
     outlier_rate: tuple[float, float] = (0.5, 0.5)
     npts: tuple[int, int] = (100, 1024)
@@ -81,6 +90,11 @@ class TrainConfig:
         if self.select_by not in SELECT_BY:
             raise DgclocError(f"select_by must be one of {', '.join(SELECT_BY)}, "
                               f"got {self.select_by!r}")
+        if self.loss not in OT_LOSSES:
+            raise DgclocError(f"loss must be one of {', '.join(OT_LOSSES)}, got {self.loss!r}")
+        if self.init_weights is not None and self.model:
+            raise DgclocError("give either init_weights or model overrides: the weights carry "
+                              "their own configuration")
         check_fields(self)
         for name, bounds in (("outlier_rate", UNIT_INTERVAL), ("npts", COUNT)):
             pair = getattr(self, name)
@@ -154,7 +168,10 @@ def export_weights(checkpoint: Path, weights: Path, half: bool = False) -> int:
     ``half``: float16 storage, as the shipped weights). Returns the checkpoint's step."""
     state = load_checkpoint(checkpoint)
     try:
-        model = DGCGNN(DGCGNNConfig(**state["config"].get("model", {})))
+        # The model's own configuration (a run from init_weights has no overrides); older
+        # checkpoints only hold the overrides.
+        config = state.get("model_config") or state["config"].get("model", {})
+        model = DGCGNN(DGCGNNConfig(**config))
         model.load_state_dict(state["model"])
     except (TypeError, ValueError, RuntimeError) as exc:
         raise DgclocError(f"checkpoint does not fit the model ({first_line(exc)})",
@@ -171,22 +188,22 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def classifier_labels(item: dict, candidates: torch.Tensor) -> torch.Tensor:
-    """1 where the candidate's 3D point reprojects within 0.01 of its 2D bearing (GT pose)."""
-    if len(candidates) == 0:
-        return torch.zeros(0)
-    xyz = item["xyz3d"][candidates[:, 0].cpu()]
-    cam = xyz @ item["query_R"].T + item["query_t"]
-    proj = cam[:, :2] / cam[:, 2:].clamp_min(1e-12)
-    err = (proj - item["pts2d"][candidates[:, 1].cpu()].double()).norm(dim=1)
-    return ((err < CLASSIFIER_LABEL_THRESHOLD) & (cam[:, 2] > 0)).float()
+def candidate_labels(item: dict, candidates: torch.Tensor) -> torch.Tensor:
+    """Float classifier targets of the model's candidates (i3d, i2d) for a
+    :func:`~dgcloc.training.samples.to_tensors` item: :func:`classifier_labels` under the
+    item's GT query pose."""
+    pose = Rigid3d(item["query_R"].numpy(), item["query_t"].numpy())
+    labels = classifier_labels(candidates.cpu().numpy(), item["pts2d"].numpy(),
+                               item["xyz3d"].numpy(), pose)
+    return torch.from_numpy(labels).float()
 
 
-def sample_loss(model: DGCGNN, item: dict, device: torch.device) -> tuple[torch.Tensor, ...]:
-    """(total, OT, classifier) loss of one sample (spec §3.1)."""
+def sample_loss(model: DGCGNN, item: dict, device: torch.device,
+                loss: str = "reference") -> tuple[torch.Tensor, ...]:
+    """(total, OT, classifier) loss of one sample (spec §3.1; ``loss`` names the OT loss)."""
     out = model(*(item[k].to(device) for k in ("pts2d", "color2d", "pts3d", "color3d")))
-    l_ot = ot_loss(out["log_scores"], item["mask"].to(device))
-    labels = classifier_labels(item, out["candidates"]).to(device)
+    l_ot = OT_LOSSES[loss](out["log_scores"], item["mask"].to(device))
+    labels = candidate_labels(item, out["candidates"]).to(device)
     l_cls = classifier_loss(out["cls_logits"], labels)
     return l_ot + l_cls, l_ot, l_cls
 
@@ -205,12 +222,15 @@ class Trainer:
             raise DgclocError(f"batch size {cfg.batch_size} must divide by {self.world} ranks")
         self.device = _device(cfg.device)
         torch.manual_seed(cfg.seed)
-        self.model = DGCGNN(DGCGNNConfig(**cfg.model)).to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.model = (load_matcher(cfg.init_weights) if cfg.init_weights is not None
+                      else DGCGNN(DGCGNNConfig(**cfg.model))).to(self.device)
+        self.trainable = _unfrozen(self.model, cfg.freeze)
+        self.optimizer = torch.optim.Adam(self.trainable, lr=cfg.lr)
         self.train_sets = self._train_sets()
         self.val_sets = [CachedSampleDataset(Path(p), (0.0, 1.0), (10, 1024), cfg.seed)
                          for p in cfg.val_caches]
         self.epoch, self.batch_index, self.step = 0, 0, 0
+        self.train_seconds = 0.0
         self.best_val = math.inf
         self.history: list[dict] = []
         self.val_history: list[dict] = []
@@ -249,9 +269,11 @@ class Trainer:
     def state(self) -> dict:
         return {
             "format": "dgcloc-train", "config": asdict(self.cfg),
-            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "model_config": asdict(self.model.cfg), "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
             "epoch": self.epoch, "batch_index": self.batch_index, "step": self.step,
-            "best_val": self.best_val, "history": self.history, "val_history": self.val_history,
+            "train_seconds": self.train_seconds, "best_val": self.best_val,
+            "history": self.history, "val_history": self.val_history,
         }
 
     def save(self, name: str) -> Path:
@@ -275,6 +297,7 @@ class Trainer:
                                                                       "step"))
         self.best_val, self.history, self.val_history = (
             state["best_val"], state["history"], state["val_history"])
+        self.train_seconds = float(state.get("train_seconds", 0.0))  # older checkpoints: 0
 
     # ---- loop -------------------------------------------------------------------------
     def train_step(self, items: list[dict], n_global: int) -> tuple[float, float, float]:
@@ -284,16 +307,16 @@ class Trainer:
         totals = torch.zeros(3, dtype=torch.float64)
         scale = self.world / max(n_global, 1)  # DDP averages over ranks
         for item in items:
-            loss, l_ot, l_cls = sample_loss(self.model, item, self.device)
+            loss, l_ot, l_cls = sample_loss(self.model, item, self.device, self.cfg.loss)
             (loss * scale).backward()
             totals += torch.tensor([loss.item(), l_ot.item(), l_cls.item()], dtype=torch.float64)
-        for p in self.model.parameters():
+        for p in self.trainable:
             # A module no sample used (e.g. cluster attention on small groups) gets a zero
             # gradient, so Adam treats it the same whatever the number of processes.
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
         if self.world > 1:
-            for p in self.model.parameters():
+            for p in self.trainable:
                 dist.all_reduce(p.grad)
                 p.grad /= self.world
             dist.all_reduce(totals)
@@ -314,15 +337,24 @@ class Trainer:
         if steps_per_epoch == 0:
             raise DgclocError(f"fewer training samples than one batch ({cfg.batch_size})")
         total = cfg.max_steps or steps_per_epoch * cfg.epochs
-        bar = Progress(TextColumn("[bold]train"), BarColumn(), TextColumn("{task.completed}/"
-                       "{task.total} steps"), TextColumn("{task.fields[info]}"),
-                       TimeRemainingColumn(), console=self.console,
-                       disable=not progress or self.rank != 0)
+        # A time budget without a step count: the bar counts minutes instead of steps.
+        by_time = cfg.max_minutes is not None and cfg.max_steps is None
+        unit = "min" if by_time else "steps"
+        bar = Progress(TextColumn("[bold]train"), BarColumn(),
+                       TextColumn(f"{{task.completed:.4g}}/{{task.total:.4g}} {unit}"),
+                       TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
+                       console=self.console, disable=not progress or self.rank != 0)
+
+        def done() -> float:
+            return self.train_seconds / 60.0 if by_time else self.step
+
         with bar:
-            task = bar.add_task("train", total=total, completed=self.step, info="")
-            while self.epoch < cfg.epochs and self.step < total:
+            task = bar.add_task("train", total=cfg.max_minutes if by_time else total,
+                                completed=done(), info="")
+            while self.epoch < cfg.epochs and self.step < total and not self.out_of_time():
                 refs = self._epoch_items(self.epoch)
-                while self.batch_index < steps_per_epoch and self.step < total:
+                while (self.batch_index < steps_per_epoch and self.step < total
+                       and not self.out_of_time()):
                     t0 = time.perf_counter()
                     batch = refs[self.batch_index * cfg.batch_size:
                                  (self.batch_index + 1) * cfg.batch_size]
@@ -336,11 +368,13 @@ class Trainer:
                     loss, l_ot, l_cls = self.train_step(mine, n_global)
                     self.step += 1
                     dt = time.perf_counter() - t0
+                    self.train_seconds += dt
                     rec = StepRecord(self.epoch, self.step, loss, l_ot, l_cls, n_global,
                                      n_global / dt)
                     self.history.append(asdict(rec))
-                    bar.update(task, completed=self.step,
-                               info=f"loss {loss:.3f}  {rec.samples_per_s:.1f} samples/s")
+                    bar.update(task, completed=done(),
+                               info=f"step {self.step}  loss {loss:.3f}  "
+                                    f"{rec.samples_per_s:.1f} samples/s")
                     if self.step % cfg.checkpoint_every == 0:
                         self.save("last.ckpt")
                         self.write_logs()
@@ -349,6 +383,10 @@ class Trainer:
         self.save("last.ckpt")
         self.write_logs()
         return self.summary()
+
+    def out_of_time(self) -> bool:
+        minutes = self.cfg.max_minutes
+        return minutes is not None and self.train_seconds >= 60.0 * minutes
 
     def end_epoch(self) -> None:
         metrics = self.validate() if self.val_sets else {}
@@ -382,7 +420,7 @@ class Trainer:
                     matches.append(0)
                     continue
                 item = ds[i]
-                losses.append(sample_loss(self.model, item, self.device)[0].item())
+                losses.append(sample_loss(self.model, item, self.device, self.cfg.loss)[0].item())
                 metrics = pose_metrics(self.model, sample, item, self.device)
                 errors.append(metrics["reprojection_error_px"])
                 inliers.append(metrics["num_inliers"])
@@ -419,6 +457,26 @@ class Trainer:
                 "last_val": last, "output": str(self.out)}
 
 
+def _unfrozen(model: DGCGNN, frozen: Sequence[str]) -> list[torch.nn.Parameter]:
+    """The parameters to train: those outside the ``frozen`` modules, which stop requiring
+    gradients. An unknown module name is an error naming the model's modules."""
+    modules = {name for name, _ in model.named_modules() if name}
+    unknown = [f for f in frozen if f not in modules]
+    if unknown:
+        top = sorted(name for name, _ in model.named_children())
+        raise DgclocError(f"freeze: no module {unknown[0]!r} in the model; its modules: "
+                          f"{', '.join(top)}")
+    trainable = []
+    for name, p in model.named_parameters():
+        if any(name.startswith(f + ".") for f in frozen):
+            p.requires_grad_(False)
+        else:
+            trainable.append(p)
+    if not trainable:
+        raise DgclocError("freeze leaves no parameter to train")
+    return trainable
+
+
 def _json_default(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
@@ -428,7 +486,8 @@ def _json_default(obj):
 def pose_metrics(model: DGCGNN, sample: MatchingSample, item: dict,
                  device: torch.device) -> dict:
     """Matches → PnP (DGC-GNN protocol) → mean pixel reprojection error of the GT matches."""
-    out = model(*(item[k].to(device) for k in ("pts2d", "color2d", "pts3d", "color3d")))
+    out = model(*(item[k].to(device) for k in ("pts2d", "color2d", "pts3d", "color3d")),
+                match_threshold=MATCH_THRESHOLD)
     m = out["matches"].cpu().numpy()
     res = estimate_pose(sample.name, sample.keypoints2d[m[:, 1]], sample.xyz3d[m[:, 0]],
                         sample.query_camera, pnp_confs["dgcgnn"])

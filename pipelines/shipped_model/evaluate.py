@@ -25,11 +25,11 @@ from rich.console import Console
 
 from dgcloc import demo, evaluate_matching
 from dgcloc.datasets import prepare_scene
-from dgcloc.localize import confs
 from dgcloc.model import DGCGNN, load_matcher, save_matcher
 from dgcloc.pipeline import RunConfig, run_scene, scene_from_dataset
+from dgcloc.pnp import confs
 from dgcloc.training.cache import main as build_cache
-from dgcloc.training.cache import read_samples
+from dgcloc.training.cache_format import read_samples
 from dgcloc.training.sfm_samples import SfmSampleConfig, SfmScene, SfmSource
 
 SHARED = Path(__file__).resolve().parents[3] / "shared"
