@@ -1,8 +1,13 @@
-"""``dgcloc demo``: the whole pipeline on the bundled Sacré-Cœur photos, leave-one-out.
+"""``dgcloc demo``: the whole pipeline on two real cases, side by side.
 
-A reference model is reconstructed from all ten photos (its poses are the ground truth).
-Each photo is then localized against a map built without it: its observations removed
-and points left with fewer than two observations dropped.
+1. **The hard case**, always: the bundled Sacré-Cœur photos, leave-one-out. A reference model is
+   reconstructed from all ten tourist photos (its poses are the ground truth); each photo is
+   then localized against a map built without it (its observations removed, points left with
+   fewer than two observations dropped). Wide baselines: the shipped DGC-GNN fails here.
+2. **A capture where DGC-GNN localizes**, when the ``shared/`` data folder is there: the
+   benchmark's ``kermit`` scene (11 photos of a plush toy, GPL), fold 0, built and scored
+   exactly as ``dgcloc benchmark localization`` does (docs/localization_benchmark.md). It is a
+   *validation* scene of that benchmark, where the verification rule was tuned, and it says so.
 """
 
 from __future__ import annotations
@@ -17,24 +22,17 @@ from rich.console import Console
 from rich.progress import track
 
 from . import features as extract_stage
-from . import matchers, scene_map
+from . import layout, matchers, scene_map
+from . import match as match_stage
+from . import pairs as pairs_stage
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import camera_center
 from .io.atomic import atomic_path, write_text_atomic
-from .io.features import features_provenance, open_h5, read_features, read_features_many
+from .io.features import features_provenance, open_h5, read_features_many
 from .io.matches import write_query_matches
-from .io.text import write_pairs
-from .localize import PnPConfig
-from .match import match_query, point_index_by_id, query_view
-from .match import provenance as match_provenance
-from .pairs import retrieval_pairs
-from .pipeline import (
-    RunConfig,
-    holdout_queries,
-    localize_query,
-    run_facts,
-    write_pose_outputs,
-)
+from .localize import localize_query, write_pose_outputs
+from .pipeline import RunConfig, holdout_queries, run_facts
+from .pnp import PnPConfig
 from .provenance import Provenance, write_h5
 from .report import comparison_table, print_report, write_report
 from .sfm import reconstruct
@@ -42,6 +40,8 @@ from .verification import default_for
 
 DEMO_IMAGES = Path(__file__).parent / "data" / "sacre_coeur"
 UNITS = "SfM units"
+CAPTURE_SCENE = "kermit"  # a benchmark scene where the shipped DGC-GNN localizes
+CAPTURE_FOLD = 0
 
 
 def scene_scale(cam_centers: np.ndarray) -> float:
@@ -63,12 +63,41 @@ def main(
     progress: bool = True,
     console: Console | None = None,
     matcher_options: Mapping[str, Mapping] | None = None,
+    shared: Path | None = None,
 ) -> dict[str, Path]:
-    """Run the demo; ``matcher_options`` maps a matcher name to its options (e.g. weights)."""
+    """Run the demo: the Sacré-Cœur case, then (with ``shared``, the shared data folder) the
+    capture case. ``matcher_options`` maps a matcher name to its options (e.g. weights)."""
     console = console or Console()
     matchers_to_run = list(matchers_to_run or default_matchers())
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    console.print("[bold]Case 1: Sacré-Cœur, the hard case[/] (bundled tourist photos, "
+                  "leave-one-out)")
+    outputs, summary = sacre_coeur(workdir, matchers_to_run, topk, progress, console,
+                                   matcher_options)
+    console.print(f"\n[bold]Case 2: {CAPTURE_SCENE}, a capture where DGC-GNN localizes[/]")
+    capture = capture_case(shared, workdir / CAPTURE_SCENE, matchers_to_run, progress, console,
+                           matcher_options)
+    if capture is not None:
+        summary[CAPTURE_SCENE] = capture
+        outputs[CAPTURE_SCENE] = workdir / CAPTURE_SCENE
+    write_text_atomic(workdir / "demo_summary.json", json.dumps(summary, indent=2))
+    console.print(f"[bold green]outputs[/] in {workdir.resolve()}:")
+    for key, path in outputs.items():
+        console.print(f"  {key:20s} {path}")
+    return outputs
+
+
+def sacre_coeur(
+    workdir: Path,
+    matchers_to_run: Sequence[str],
+    topk: int,
+    progress: bool,
+    console: Console,
+    matcher_options: Mapping[str, Mapping] | None,
+) -> tuple[dict[str, Path], dict]:
+    """Case 1: every bundled photo localized against a map without it; the outputs and a
+    summary per matcher."""
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
@@ -78,25 +107,26 @@ def main(
 
     t = time.perf_counter()
     console.print("[bold]2/5[/] SIFT keypoints + colours")
-    feature_path = workdir / "features.h5"
+    feature_path = workdir / layout.FEATURES
     extract_stage.main(DEMO_IMAGES, feature_path, progress=progress)
     timings["extract"] = time.perf_counter() - t
 
     t = time.perf_counter()
     console.print("[bold]3/5[/] descriptor-free map")
-    full_map = scene_map.build_map(scene_map.read_model(model_dir), feature_path, progress=False)
+    model = scene_map.read_model(model_dir)
+    full_map = scene_map.build_map(model, feature_path, progress=False)
     features_prov = features_provenance(feature_path)
     full_map.provenance = Provenance.create(
         "map", scene_map.map_settings(model_dir), {"features": features_prov.fingerprint})
-    full_map.save(workdir / "map.h5")
+    full_map.save(workdir / layout.MAP)
     names = full_map.image_names
-    cameras, gt = holdout_queries(model_dir, names)
+    cameras, gt = holdout_queries(model_dir, names, model)
     timings["map"] = time.perf_counter() - t
 
     t = time.perf_counter()
     console.print("[bold]4/5[/] retrieval (VLAD on RootSIFT), leave-one-out")
-    retrieval = retrieval_pairs(feature_path, names, names, topk)
-    write_pairs(workdir / "pairs-query.txt", retrieval)
+    retrieval = pairs_stage.main(workdir / layout.QUERY_PAIRS, full_map, feature_path, names,
+                                 topk)
     timings["pairs"] = time.perf_counter() - t
 
     feats = read_features_many(feature_path, names)
@@ -114,29 +144,27 @@ def main(
         sub.mkdir(parents=True, exist_ok=True)
         t_match = t_loc = 0.0
         results = []
-        matches_path = sub / f"matches-{matcher_name}.h5"
+        matches_path = sub / layout.matches(matcher_name)
         verify = default_for(matcher_name)
-        lists = {name: retrieval[name][:topk] for name in names}
+        lists = match_stage.topk_lists(retrieval, names, full_map, topk)
         # Each query is matched against the map without it (leave-one-out).
-        base = match_provenance(features_prov, full_map, lists, matcher, topk, cameras)
+        base = match_stage.provenance(features_prov, full_map, lists, matcher, topk, cameras)
         prov = Provenance.create("match", {**base.settings, "leave_one_out": True}, base.inputs)
         with atomic_path(matches_path) as tmp, open_h5(tmp, "w") as fd:
             write_h5(fd, prov)
             for name in track(names, description=f"5/5 {matcher_name}", disable=not progress):
                 t = time.perf_counter()
                 loo_map = full_map.without_images([name])
-                q = query_view(name, feats[name], cameras[name])
-                m = match_query(matcher, q, loo_map, lists[name], feats)
+                m = match_stage.match_query(matcher, name, feats[name], cameras[name], loo_map,
+                                            lists[name], feats)
                 write_query_matches(fd, name, m)
                 t_match += time.perf_counter() - t
                 t = time.perf_counter()
-                keypoints = read_features(feature_path, name, with_descriptors=False).keypoints
-                results.append(localize_query(
-                    name, keypoints[m.keypoint_index], point_index_by_id(loo_map, m.point3D_id),
-                    loo_map, m.db_images, cameras[name], feats[name].image_size, pnp, verify))
+                results.append(localize_query(name, m, feats[name], cameras[name], loo_map, pnp,
+                                              verify))
                 t_loc += time.perf_counter() - t
         poses_path, _ = write_pose_outputs(
-            sub / "poses.txt", results, pnp, cameras,
+            sub / layout.POSES, results, pnp, cameras,
             {"features": features_prov.fingerprint, "map": full_map.provenance.fingerprint,
              "matches": prov.fingerprint}, verify)
         stage_times = {**timings, "match": t_match, "localize": t_loc}
@@ -145,7 +173,8 @@ def main(
         )
         evaluations[matcher_name] = evaluation
         refused[matcher_name] = sum(r.rejected_pose is not None for r in results)
-        extra = run_facts(full_map, workdir / "map.h5", results, RunConfig(matcher_name, topk=topk))
+        extra = run_facts(full_map, workdir / layout.MAP, results,
+                          RunConfig(matcher_name, topk=topk))
         extra["protocol"] = "leave-one-out on the bundled Sacré-Cœur photos"
         extra["scene_scale"] = scale
         extra["median_center_error_relative"] = evaluation.hloc.median_translation / scale
@@ -173,19 +202,55 @@ def main(
                 f"recall {100 * ev.hloc.recall[ev.thresholds[1]]:.0f} % at "
                 f"{ev.thresholds[1].label(UNITS)}")
         console.print(
-            "  These ten tourist photos are the hard, wide-baseline case. The benchmark of ten "
-            "real captures (docs/localization_benchmark.md) shows where the shipped DGC-GNN "
-            "localizes (about half of the validation queries: indoor objects, an aerial set) "
-            "and where it does not; verification refuses its wrong poses instead of "
-            "reporting them.")
+            "  These ten tourist photos are the hard, wide-baseline case: the shipped DGC-GNN "
+            "does not localize them, and verification refuses its wrong poses instead of "
+            "reporting them. Case 2 shows a capture where it does.")
         outputs["comparison"] = workdir / "comparison.md"
-    console.print(f"[bold green]outputs[/] in {workdir.resolve()}:")
-    for key, path in outputs.items():
-        console.print(f"  {key:20s} {path}")
-    (workdir / "demo_summary.json").write_text(json.dumps(
-        {k: {"n_localized": e.hloc.n_localized, "n_queries": e.hloc.n_queries,
-             "n_refused": refused[k],
-             "median_center_error": e.hloc.median_translation,
-             "median_rotation_deg": e.hloc.median_rotation_deg} for k, e in evaluations.items()},
-        indent=2))
-    return outputs
+    summary = {k: {"n_localized": e.hloc.n_localized, "n_queries": e.hloc.n_queries,
+                   "n_refused": refused[k],
+                   "median_center_error": e.hloc.median_translation,
+                   "median_rotation_deg": e.hloc.median_rotation_deg}
+               for k, e in evaluations.items()}
+    return outputs, summary
+
+
+def capture_case(
+    shared: Path | None,
+    workdir: Path,
+    matchers_to_run: Sequence[str],
+    progress: bool,
+    console: Console,
+    matcher_options: Mapping[str, Mapping] | None,
+) -> dict | None:
+    """Case 2: fold 0 of the benchmark's :data:`CAPTURE_SCENE`, run and scored as the
+    benchmark does (OpenCV solver, each matcher's default verification); None, with a note,
+    when the shared data folder is not there."""
+    from . import benchmark
+
+    scene = benchmark.select_scenes([CAPTURE_SCENE])[0]
+    if shared is None or not scene.images(shared).is_dir():
+        where = "no shared data folder given" if shared is None else f"{shared} has no {scene.path}"
+        console.print(f"  skipped: {where}. With the project's shared/ folder beside the checkout "
+                      "(or --shared DIR), the demo also runs this case.")
+        return None
+    console.print(f"  {scene.kind} ({scene.licence}); every 5th photo is a query against a map "
+                  "re-triangulated without it. This is a [bold]validation[/] scene of the "
+                  "benchmark: the verification rule was tuned on it.")
+    prepared = benchmark.prepare(scene, shared, workdir / "scene", CAPTURE_FOLD, progress)
+    runs = benchmark.run_scene(prepared, workdir / "run", matchers_to_run, ["opencv"],
+                               dict(matcher_options or {}), progress)
+    summary = {}
+    for run in runs:
+        s = benchmark.summarize(run, default_for(run.matcher))
+        summary[run.matcher] = s
+        console.print(
+            f"  {run.matcher:10s} accepted {s['accepted']}/{s['queries']} poses, "
+            f"{s['wrong_accepted']} of them wrong; within (1 % of depth, 2°): "
+            f"{100 * s['recall@0.01,2']:.0f} %, within (5 %, 10°): "
+            f"{100 * s['recall@0.05,10']:.0f} %; median camera-centre error "
+            + (f"{100 * s['median_translation_rel']:.2f} % of the scene depth "
+               f"({prepared.depth:.3g} units)" if np.isfinite(s["median_translation_rel"])
+               else "∞ (half the queries or more not localized)"))
+    console.print("  The whole benchmark (10 scenes, both solvers): "
+                  "docs/localization_benchmark.md")
+    return summary

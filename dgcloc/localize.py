@@ -1,327 +1,194 @@
-"""Stage 5 — camera pose from 2D-3D matches: P3P/AP3P-RANSAC, then Levenberg-Marquardt.
+"""Stage 5 — localize: the pose of every query from its matches, as hloc's ``localize_sfm``.
 
-Keypoints are undistorted with the query camera into normalised coordinates first, so
-OpenCV runs with K = I and no distortion (as the DGC-GNN evaluation does) and the pixel
-threshold is divided by the mean focal length. ``solver="pycolmap"`` uses COLMAP's
-LO-RANSAC + refinement on the raw keypoints with the full camera model instead.
-RANSAC is seeded per query, so repeated runs give identical poses.
+Reads a run's features, map and matches (and the query cameras: a query list, or by default
+the cameras the match stage recorded), estimates each query's pose (:mod:`dgcloc.pnp`),
+verifies it (:mod:`dgcloc.verification`) and writes ``poses.txt`` (hloc's results format)
+with its log ``poses_log.json``. The inputs are checked against each other first, from the
+provenance each file records: matches of other features, of another map or of other query
+cameras would give confident poses from mismatched data.
 """
 
 from __future__ import annotations
 
-import time
+import json
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
-from typing import Literal
+from pathlib import Path
 
-import cv2
 import numpy as np
-import pycolmap
+from rich.console import Console
+from rich.progress import track
 
 from .errors import DgclocError
-from .geometry import Camera, Rigid3d
-from .options import (
-    COUNT,
-    NON_NEGATIVE_INT,
-    POSITIVE,
-    PROBABILITY_OPEN,
-    Bounds,
-    bounded,
-    check_fields,
-)
-from .verification import Verification, VerifyConfig
-
-MIN_MATCHES = 4
-
-
-SOLVERS = ("opencv", "pycolmap")
-METHODS = ("ap3p", "p3p")
+from .evaluation import check_gt_coverage, evaluate_poses
+from .geometry import Camera
+from .io.atomic import write_text_atomic
+from .io.features import Features, check_image_size, read_features
+from .io.matches import QueryMatches, read_all_matches
+from .io.text import read_poses, read_query_list, write_poses
+from .layout import MAP, log_for, report_dir_for
+from .match import load_inputs, point_index_by_id
+from .pnp import PnPConfig, PoseResult, confs, estimate_pose
+from .provenance import Provenance, file_digest, read_h5_file, require_input
+from .report import localized, print_report, write_report
+from .scene_map import SceneMap
+from .verification import VerifyConfig, default_for, support_images
+from .verification import verify as verify_pose
 
 
 @dataclass(frozen=True)
-class PnPConfig:
-    solver: Literal["opencv", "pycolmap"] = "opencv"
-    method: Literal["ap3p", "p3p"] = "ap3p"
-    max_error_px: float | None = bounded(12.0, POSITIVE)
-    # Threshold on the z=1 plane; used instead of max_error_px when set (DGC-GNN: 0.001).
-    max_error_normalized: float | None = bounded(None, POSITIVE)
-    iterations: int = bounded(10_000, COUNT)
-    confidence: float = bounded(0.9999, PROBABILITY_OPEN)
-    refine: bool = True
-    # OpenCV: LO-RANSAC (OpenCV's P3P/AP3P minimal solver; every new best hypothesis is
-    # refined: inliers re-selected, robust Cauchy least squares, repeated). Off in the paper's
-    # protocol ("dgcgnn"): cv2.solvePnPRansac and one LM.
-    local_optimization: bool = True
-    lo_iterations: int = bounded(10, COUNT)
-    lo_loss_scale_px: float = bounded(1.0, POSITIVE)  # Cauchy scale, as COLMAP's refinement
-    seed: int = bounded(0, NON_NEGATIVE_INT)
-    min_inliers: int = bounded(MIN_MATCHES, Bounds(low=MIN_MATCHES, integer=True))
-
-    def __post_init__(self) -> None:
-        if self.solver not in SOLVERS:
-            raise DgclocError(f"--solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        if self.method not in METHODS:
-            raise DgclocError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
-        if self.max_error_px is None and self.max_error_normalized is None:
-            raise DgclocError("give a RANSAC threshold (--max-error-px)")
-        check_fields(self)
-
-    def threshold_normalized(self, camera: Camera) -> float:
-        if self.max_error_normalized is not None:
-            return self.max_error_normalized
-        return float(self.max_error_px) / camera.mean_focal
-
-    def threshold_px(self, camera: Camera) -> float:
-        if self.max_error_px is not None:
-            return self.max_error_px
-        return float(self.max_error_normalized) * camera.mean_focal
+class LocalizeOutputs:
+    poses: Path
+    log: Path
+    results: list[PoseResult]
+    report: Path | None = None  # report.md, with ground truth
 
 
-confs: dict[str, PnPConfig] = {
-    # Robust default for localization with any matcher.
-    "default": PnPConfig(),
-    # The DGC-GNN / GoMatch evaluation protocol (spec §4.1): AP3P, 0.001 on the z=1 plane,
-    # 1000 iterations, confidence 0.99, one LM on the RANSAC inliers.
-    "dgcgnn": PnPConfig(
-        max_error_px=None, max_error_normalized=0.001, iterations=1000, confidence=0.99,
-        local_optimization=False,
-    ),
-    # hloc's localize_sfm: pycolmap LO-RANSAC, 12 px.
-    "hloc": PnPConfig(solver="pycolmap", max_error_px=12.0),
-}
+def recorded_queries(matches_path: Path) -> dict[str, Camera]:
+    """The query cameras a matches file was made with (the match stage records them), so
+    the poses of a finished match step need no query list."""
+    prov = read_h5_file(matches_path, "match")
+    try:
+        return {name: Camera.from_tokens(tokens)
+                for name, tokens in prov.settings["queries"].items()}
+    except (KeyError, AttributeError, TypeError, ValueError):
+        raise DgclocError("records no query cameras: give --queries", matches_path) from None
 
 
-@dataclass
-class PoseResult:
-    """Outcome of one query; ``cam_from_world`` is None when localization failed."""
-
-    name: str
-    cam_from_world: Rigid3d | None
-    num_matches: int
-    num_inliers: int
-    inlier_mask: np.ndarray
-    time_s: float
-    failure: str | None = None
-    verification: Verification | None = None
-    rejected_pose: Rigid3d | None = None  # the estimate that verification refused
-
-    @property
-    def success(self) -> bool:
-        return self.cam_from_world is not None
-
-    @property
-    def estimate(self) -> Rigid3d | None:
-        """The RANSAC pose, accepted or not (what hloc-style output would write)."""
-        return self.cam_from_world if self.cam_from_world is not None else self.rejected_pose
-
-    def verified(self, conf: VerifyConfig) -> PoseResult:
-        """This result under ``conf``: a pose failing it becomes a failure with its reasons."""
-        if not conf.enabled or self.verification is None or self.cam_from_world is None:
-            return self
-        reasons = self.verification.failures(conf)
-        if not reasons:
-            return self
-        return replace(self, cam_from_world=None, rejected_pose=self.cam_from_world,
-                       failure="rejected by verification: " + "; ".join(reasons))
-
-    def log_record(self) -> dict:
-        return {
-            "name": self.name,
-            "success": self.success,
-            "num_matches": self.num_matches,
-            "num_inliers": self.num_inliers,
-            "time_s": round(self.time_s, 6),
-            "failure": self.failure,
-            "cam_from_world": _pose_record(self.cam_from_world),
-            "verification": None if self.verification is None else self.verification.to_dict(),
-            "rejected_cam_from_world": _pose_record(self.rejected_pose),
-        }
-
-
-def _pose_record(pose: Rigid3d | None) -> dict | None:
-    if pose is None:
-        return None
-    return {"qvec_wxyz": pose.quat_wxyz.tolist(), "tvec": pose.translation.tolist()}
-
-
-def _fail(name: str, n: int, start: float, reason: str) -> PoseResult:
-    return PoseResult(name, None, n, 0, np.zeros(n, bool), time.perf_counter() - start, reason)
-
-
-def _opencv(bearings, points3d, camera, conf):
-    obj = np.ascontiguousarray(points3d, dtype=np.float64).reshape(-1, 1, 3)
-    img = np.ascontiguousarray(bearings, dtype=np.float64).reshape(-1, 1, 2)
-    threshold = conf.threshold_normalized(camera)
-    if conf.refine and conf.local_optimization:
-        scale = conf.lo_loss_scale_px / camera.mean_focal
-        return lo_ransac(obj[:, 0], img[:, 0], threshold, scale, conf)
-    flags = {"ap3p": cv2.SOLVEPNP_AP3P, "p3p": cv2.SOLVEPNP_P3P}[conf.method]
-    cv2.setRNGSeed(conf.seed)
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        obj, img, np.eye(3), None,
-        iterationsCount=conf.iterations,
-        reprojectionError=threshold,
-        confidence=conf.confidence,
-        flags=flags,
-    )
-    if not ok or inliers is None or not np.all(np.isfinite(tvec)):
-        return None
-    inliers = inliers.ravel()
-    if conf.refine and len(inliers) >= MIN_MATCHES:
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], np.eye(3), None, rvec, tvec)
-    mask = np.zeros(len(points3d), bool)
-    mask[inliers] = True
-    return Rigid3d(cv2.Rodrigues(rvec)[0], tvec.ravel()), mask
-
-
-def _inliers(points3d: np.ndarray, bearings: np.ndarray, rotation: np.ndarray,
-             translation: np.ndarray, threshold: float) -> np.ndarray:
-    cam = points3d @ rotation.T + translation
-    z = cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.linalg.norm(cam[:, :2] / z[:, None] - bearings, axis=1)
-    return (z > 0) & (err < threshold)
-
-
-def lo_ransac(points3d: np.ndarray, bearings: np.ndarray, threshold: float, loss_scale: float,
-              conf: PnPConfig) -> tuple[Rigid3d, np.ndarray] | None:
-    """LO-RANSAC with OpenCV's P3P / AP3P minimal solver, on bearings (K = I).
-
-    Each sample of three matches gives up to four poses (``cv2.solveP3P``); a pose with more
-    inliers than the best so far is locally optimised (:func:`local_optimization`: inliers
-    re-selected, robust Cauchy fit, repeated) before it is compared, as in COLMAP's LO-RANSAC,
-    so the winner is the best *refined* hypothesis rather than the best raw sample. Sampling is
-    seeded (``conf.seed``) and stops at ``conf.confidence`` or ``conf.iterations``.
-    """
-    n = len(points3d)
-    flags = {"ap3p": cv2.SOLVEPNP_AP3P, "p3p": cv2.SOLVEPNP_P3P}[conf.method]
-    rng = np.random.default_rng(conf.seed)
-    best: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # rvec, tvec, inliers
-    best_count, required, iteration = 0, conf.iterations, 0
-    while iteration < min(required, conf.iterations):
-        iteration += 1
-        sample = rng.choice(n, 3, replace=False)
-        try:
-            count, rvecs, tvecs = cv2.solveP3P(points3d[sample], bearings[sample], np.eye(3),
-                                               None, flags=flags)
-        except cv2.error:  # a degenerate sample (repeated or collinear points)
-            continue
-        for rvec, tvec in zip(rvecs[:count], tvecs[:count], strict=True):
-            rotation = cv2.Rodrigues(rvec)[0]
-            mask = _inliers(points3d, bearings, rotation, tvec.ravel(), threshold)
-            if mask.sum() <= best_count or mask.sum() < MIN_MATCHES:
-                continue
-            r, t, mask = local_optimization(points3d, bearings, rvec.ravel(), tvec.ravel(),
-                                            threshold, loss_scale, conf.lo_iterations, mask)
-            if mask.sum() > best_count:
-                best, best_count = (r, t, mask), int(mask.sum())
-                ratio = best_count / n
-                miss = 1.0 - ratio**3
-                required = (int(np.ceil(np.log(1 - conf.confidence) / np.log(miss)))
-                            if 0 < miss < 1 else iteration)
-    if best is None:
-        return None
-    rvec, tvec, mask = best
-    return Rigid3d(cv2.Rodrigues(np.asarray(rvec, np.float64))[0], np.asarray(tvec).ravel()), mask
-
-
-def _residuals(params: np.ndarray, points3d: np.ndarray, bearings: np.ndarray) -> np.ndarray:
-    """Reprojection residuals on the z=1 plane of ``params`` = (rvec, tvec)."""
-    cam = points3d @ cv2.Rodrigues(params[:3])[0].T + params[3:]
-    z = np.where(np.abs(cam[:, 2:]) > 1e-12, cam[:, 2:], 1e-12)
-    return (cam[:, :2] / z - bearings).ravel()
-
-
-def local_optimization(
-    points3d: np.ndarray,
-    bearings: np.ndarray,
-    rvec: np.ndarray,
-    tvec: np.ndarray,
-    threshold: float,
-    loss_scale: float,
-    iterations: int,
-    mask: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """LO-RANSAC-style refinement of a pose on bearings (K = I).
-
-    One LM on the RANSAC inliers leaves the pose pulled by matches anywhere inside the
-    (generous) RANSAC threshold. Here the inliers are re-selected under the current pose and the
-    pose re-fitted on them with a robust Cauchy loss (scale ``loss_scale``, COLMAP's choice
-    for its refinement), until the inlier set stops changing. Returns (rvec, tvec, inliers);
-    the input pose is kept if refitting ever loses support.
-    """
-    from scipy.optimize import least_squares
-
-    params = np.concatenate([np.ravel(rvec), np.ravel(tvec)]).astype(np.float64)
-    best = (params, mask)
-    for _ in range(iterations):
-        current = best[1]
-        if current.sum() < MIN_MATCHES:
-            break
-        fit = least_squares(_residuals, best[0], args=(points3d[current], bearings[current]),
-                            loss="cauchy", f_scale=loss_scale, method="trf", x_scale="jac")
-        errors = np.linalg.norm(_residuals(fit.x, points3d, bearings).reshape(-1, 2), axis=1)
-        cam_z = points3d @ cv2.Rodrigues(fit.x[:3])[0][2] + fit.x[5]
-        inliers = (errors < threshold) & (cam_z > 0)
-        if inliers.sum() < max(MIN_MATCHES, int(0.9 * best[1].sum())):
-            break  # the refit lost support: keep what we had
-        best = (fit.x, inliers)
-        if np.array_equal(inliers, current):
-            break
-    return best[0][:3], best[0][3:], best[1]
-
-
-def _pycolmap(keypoints, points3d, camera, conf):
-    est = pycolmap.AbsolutePoseEstimationOptions()
-    est.ransac.max_error = conf.threshold_px(camera)
-    est.ransac.confidence = conf.confidence
-    est.ransac.max_num_trials = conf.iterations
-    est.ransac.random_seed = conf.seed
-    ref = pycolmap.AbsolutePoseRefinementOptions()
-    ref.refine_focal_length = False
-    ref.refine_extra_params = False
-    args = (np.asarray(keypoints, np.float64) + 0.5,  # COLMAP's pixel convention
-            np.asarray(points3d, np.float64), camera.to_pycolmap(), est)
-    if conf.refine:
-        ret = pycolmap.estimate_and_refine_absolute_pose(*args, ref)
-    else:
-        ret = pycolmap.estimate_absolute_pose(*args)
-    if ret is None:
-        return None
-    return Rigid3d.from_pycolmap(ret["cam_from_world"]), np.asarray(ret["inlier_mask"], bool)
-
-
-def estimate_pose(
+def localize_query(
     name: str,
-    keypoints: np.ndarray,
-    points3d: np.ndarray,
+    matches: QueryMatches,
+    features: Features,
     camera: Camera,
-    conf: PnPConfig = PnPConfig(),
+    scene_map: SceneMap,
+    conf: PnPConfig,
+    verify: VerifyConfig,
 ) -> PoseResult:
-    """Pose of one query from matched keypoints (pixels) and 3D points (world)."""
-    start = time.perf_counter()
-    n = len(keypoints)
-    if len(points3d) != n:
-        raise ValueError("keypoints and points3d must have the same length")
-    if n < MIN_MATCHES:
-        return _fail(name, n, start, f"only {n} matches (need {MIN_MATCHES})")
-    if conf.solver == "opencv":
-        out = _opencv(camera.bearings(keypoints), points3d, camera, conf)
-    elif conf.solver == "pycolmap":
-        out = _pycolmap(keypoints, points3d, camera, conf)
+    """PnP on one query's matches against ``scene_map``, then verification: the unit every
+    run repeats, and the demo's leave-one-out loop (each query against a map without it).
+
+    The verification is always recorded; the pose is refused only when ``verify.enabled``.
+    """
+    points = point_index_by_id(scene_map, matches.point3D_id)
+    keypoints = features.keypoints[matches.keypoint_index]
+    result = estimate_pose(name, keypoints, scene_map.xyz[points], camera, conf)
+    if not result.success:
+        return result
+    db = scene_map.image_indices(matches.db_images)
+    inlier_points = np.unique(points[result.inlier_mask])
+    support = support_images(inlier_points, scene_map.track_offsets, scene_map.track_image, db)
+    rest = ~result.inlier_mask
+    rival = estimate_pose(name, keypoints[rest], scene_map.xyz[points[rest]], camera,
+                          replace(conf, local_optimization=False))
+    result.verification = verify_pose(keypoints, result.inlier_mask, features.image_size,
+                                      support, verify.grid, rival.num_inliers)
+    return result.verified(verify)
+
+
+def localize_all(
+    feature_path: Path,
+    map_path: Path | SceneMap,
+    matches_path: Path,
+    queries: Mapping[str, Camera],
+    conf: PnPConfig,
+    progress: bool = True,
+    verify: VerifyConfig | None = None,
+) -> tuple[list[PoseResult], dict[str, str]]:
+    """PnP and verification for every query; also returns the fingerprints of the stage
+    files it used. A pose that fails ``verify`` is a failure with its reasons (and kept in the
+    result as ``rejected_pose``); ``verify.enabled=False`` accepts every estimated pose.
+
+    The matches file must have been made from these features and this map, and with the
+    same query cameras: anything else would give confident poses from mismatched data.
+    """
+    features_prov, smap = load_inputs(feature_path, map_path)
+    matches_prov = read_h5_file(matches_path, "match")
+    verify = verify or default_for(matches_prov.settings.get("matcher", {}).get("name", ""))
+    require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
+    where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
+    require_input(matches_prov, matches_path, "map", smap.provenance, where)
+    matched_cameras = matches_prov.settings.get("queries", {})
+    all_matches = read_all_matches(matches_path)
+    results = []
+    for name in track(list(queries), description="localize", disable=not progress):
+        if name not in all_matches:
+            raise DgclocError(f"query {name!r} is not in the matches file", matches_path)
+        if matched_cameras.get(name) != queries[name].to_tokens():
+            raise DgclocError(
+                f"query {name!r} was matched with another camera ({matched_cameras.get(name)}) "
+                "than the query list gives: use the query list of the match step",
+                matches_path)
+        m = all_matches[name]
+        features = read_features(feature_path, name, with_descriptors=False)
+        check_image_size(name, queries[name], features, feature_path)
+        if len(m) and int(m.keypoint_index.max()) >= len(features):
+            raise DgclocError(f"query {name!r}: matches refer to keypoints the features file "
+                              "does not have", matches_path)
+        results.append(localize_query(name, m, features, queries[name], smap, conf, verify))
+    inputs = {"features": features_prov.fingerprint, "map": smap.provenance.fingerprint,
+              "matches": matches_prov.fingerprint}
+    return results, inputs
+
+
+def write_pose_outputs(poses_path: Path, results: Sequence[PoseResult], conf: PnPConfig,
+                       cameras: Mapping[str, Camera], inputs: Mapping[str, str],
+                       verify: VerifyConfig | None = None) -> tuple[Path, Path]:
+    """``poses.txt`` (hloc results) and its log, which records what the poses came from and
+    the digest of the poses file, so a report never pairs a log with other poses."""
+    poses_path = Path(poses_path)
+    verify = verify or VerifyConfig()
+    log_path = log_for(poses_path)
+    write_poses(poses_path, {r.name: r.cam_from_world for r in results if r.success})
+    records = [{**r.log_record(), "camera": asdict(cameras[r.name])} for r in results]
+    prov = Provenance.create("localize", {"pnp": asdict(conf), "verify": asdict(verify)}, inputs)
+    log = {"pnp": asdict(conf), "verify": asdict(verify), "provenance": asdict(prov),
+           "poses_sha256": file_digest(poses_path), "queries": records}
+    write_text_atomic(log_path, json.dumps(log, indent=2))
+    return poses_path, log_path
+
+
+def main(
+    feature_path: Path,
+    map_path: Path,
+    matches_path: Path,
+    poses_path: Path,
+    queries: Path | Mapping[str, Camera] | None = None,
+    conf: PnPConfig | str = "default",
+    verify: VerifyConfig | None = None,
+    gt: Path | None = None,
+    units: str = "scene units",
+    progress: bool = True,
+    console: Console | None = None,
+) -> LocalizeOutputs:
+    """Localize the queries of a matches file and write ``poses_path`` and its log.
+
+    ``queries`` is a query list (or its cameras); by default the cameras the matches file
+    records. ``conf`` is a :class:`PnPConfig` or a preset name (:data:`dgcloc.pnp.confs`);
+    ``verify`` defaults to the matcher's rule. With ``gt`` (checked to cover every query
+    before anything runs) the poses are also evaluated into ``report-<tag>/`` beside them.
+    """
+    console = console or Console()
+    conf = confs[conf] if isinstance(conf, str) else conf
+    if queries is None:
+        cameras = recorded_queries(matches_path)
+    elif isinstance(queries, Mapping):
+        cameras = dict(queries)
     else:
-        raise DgclocError(f"unknown PnP solver {conf.solver!r}")
-    if out is None:
-        return _fail(name, n, start, "RANSAC found no pose")
-    cam_from_world, mask = out
-    if mask.sum() < conf.min_inliers:
-        return _fail(name, n, start, f"only {int(mask.sum())} inliers")
-    return PoseResult(name, cam_from_world, n, int(mask.sum()), mask, time.perf_counter() - start)
-
-
-def configure(base: str | PnPConfig = "default", **overrides) -> PnPConfig:
-    conf = confs[base] if isinstance(base, str) else base
-    return replace(conf, **{k: v for k, v in overrides.items() if v is not None})
-
-
-def describe(conf: PnPConfig) -> dict:
-    return asdict(conf)
+        cameras = read_query_list(queries)
+    gt_poses = None
+    if gt is not None:
+        gt_poses = read_poses(gt)
+        check_gt_coverage(cameras, gt_poses, gt)
+    results, inputs = localize_all(feature_path, map_path, matches_path, cameras, conf,
+                                   progress, verify)
+    poses, log = write_pose_outputs(poses_path, results, conf, cameras, inputs, verify)
+    console.print(f"{localized(results)} → {poses} (log {log})")
+    if gt_poses is None:
+        return LocalizeOutputs(poses, log, results)
+    title = "dgcloc localize"
+    evaluation = evaluate_poses({r.name: r.cam_from_world for r in results}, gt_poses,
+                                list(cameras), gt_path=gt)
+    paths = write_report(evaluation, report_dir_for(poses), title=title, units=units)
+    print_report(evaluation, title=title, units=units, console=console)
+    console.print(f"report: {paths['md']}")
+    return LocalizeOutputs(poses, log, results, paths["md"])

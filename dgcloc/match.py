@@ -1,4 +1,4 @@
-"""Stage 4 — 2D-3D matching of each query against the points of its retrieved db images."""
+"""Stage 4 — match: 2D-3D matches of each query against the points of its retrieved db images."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from .io.features import (
     read_features_many,
 )
 from .io.matches import QueryMatches, write_query_matches
+from .layout import MAP
 from .log import logger
 from .matchers.base import DatabaseView, Matcher, QueryView, describe_matcher
 from .options import COUNT, check_number
@@ -69,11 +70,16 @@ def database_views(
 
 def match_query(
     matcher: Matcher,
-    query: QueryView,
+    name: str,
+    features: Features,
+    camera: Camera,
     scene_map: SceneMap,
     db_names: Sequence[str],
     db_features: Mapping[str, Features] | None,
 ) -> QueryMatches:
+    """One query against the points of its db images in ``scene_map``: the unit the stage
+    repeats, and the demo's leave-one-out loop (each query against a map without it)."""
+    query = query_view(name, features, camera)
     matches = matcher.match(query, database_views(scene_map, db_names, db_features))
     return QueryMatches(
         keypoint_index=matches.keypoint_index,
@@ -137,7 +143,7 @@ def load_inputs(feature_path: Path, map_path: Path | SceneMap) -> tuple[Provenan
     if scene_map.provenance is None:
         raise DgclocError("the map has no provenance record (build it with `dgcloc map`)")
     features = features_provenance(feature_path)
-    where = map_path if not isinstance(map_path, SceneMap) else Path("map.h5")
+    where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
     require_input(scene_map.provenance, where, "features", features, Path(feature_path))
     return features, scene_map
 
@@ -168,10 +174,8 @@ def main(
             check_image_size(name, queries[name], features, feature_path)
             if matcher.needs_descriptors and features.descriptors is None:
                 raise DgclocError(f"query {name!r} has no descriptors", feature_path)
-            q = query_view(name, features, queries[name])
-            write_query_matches(
-                fd, name, match_query(matcher, q, scene_map, lists[name], db_features)
-            )
+            write_query_matches(fd, name, match_query(matcher, name, features, queries[name],
+                                                      scene_map, lists[name], db_features))
     return matches_path
 
 

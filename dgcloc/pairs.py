@@ -1,15 +1,16 @@
-"""Stage 3 — which database images each query is matched against.
+"""Stage 3 — pairs: which database images each query is matched against.
 
-Two sources, as in hloc: covisibility in the map (database–database pairs, e.g. for
-training or triangulation) and, for queries without a given pair file, a weight-free
-global retrieval: **VLAD on RootSIFT** (Jégou et al. 2010; DenseVLAD of the 7Scenes
-pair files is its densely sampled variant). The vocabulary is a seeded k-means on the
-database descriptors, so nothing learned is downloaded and results are reproducible.
+Three sources, as in hloc: a given pair file (a benchmark's retrieval), covisibility in the
+map (database–database pairs, e.g. for training or triangulation) and, for queries without a
+given pair file, a weight-free global retrieval: **VLAD on RootSIFT** (Jégou et al. 2010;
+DenseVLAD of the 7Scenes pair files is its densely sampled variant). The vocabulary is a
+seeded k-means on the database descriptors, so nothing learned is downloaded and results
+are reproducible.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from scipy.cluster.vq import kmeans2
 from .errors import DgclocError
 from .io.features import read_features_many
 from .io.text import write_pairs
+from .match import load_inputs
 from .options import COUNT, check_number
 from .scene_map import SceneMap
 
@@ -109,22 +111,55 @@ def retrieval_pairs(
 def covisibility_pairs(scene_map: SceneMap, topk: int) -> dict[str, list[str]]:
     """For each database image, the ``topk`` images sharing most 3D points (at least one)."""
     check_number("--topk", topk, COUNT)
-    covis = scene_map.covisibility()
+    covis = scene_map.covisibility()  # sparse: only pairs sharing a point are stored
     pairs = {}
     for i, name in enumerate(scene_map.image_names):
-        order = np.argsort(-covis[i], kind="stable")[:topk]
-        pairs[name] = [scene_map.image_names[j] for j in order if covis[i, j] > 0]
+        lo, hi = covis.indptr[i], covis.indptr[i + 1]
+        partners, shared = covis.indices[lo:hi], covis.data[lo:hi]
+        order = np.lexsort((partners, -shared))[:topk]  # most shared first, ties by index
+        pairs[name] = [scene_map.image_names[j] for j in partners[order]]
     return pairs
 
 
-def restrict_to_map(
-    retrieval: Mapping[str, Sequence[str]], scene_map: SceneMap
+def for_queries(given: Mapping[str, Sequence[str]], queries: Iterable[str],
+                source: Path | None = None) -> dict[str, list[str]]:
+    """A given pair file's lists of ``queries`` (its other lines are not this run's); a query
+    it does not list is an error naming the file (``source``)."""
+    lists = {}
+    for q in queries:
+        if q not in given:
+            raise DgclocError(f"no pairs for query {q!r}", source)
+        lists[q] = list(given[q])
+    return lists
+
+
+def main(
+    output: Path,
+    map_path: Path | SceneMap,
+    feature_path: Path | None = None,
+    queries: Sequence[str] | None = None,
+    topk: int = 10,
+    given: Mapping[str, Sequence[str]] | None = None,
+    progress: bool = False,
 ) -> dict[str, list[str]]:
-    """Keep only database images of the map (a pair file may list images the map lacks)."""
-    known = set(scene_map.image_names)
-    return {q: [d for d in dbs if d in known] for q, dbs in retrieval.items()}
+    """Write the pairs that the match stage reads, and return them.
 
-
-def main(pairs_path: Path, retrieval: Mapping[str, Sequence[str]]) -> Path:
-    write_pairs(pairs_path, retrieval)
-    return pairs_path
+    With ``given`` (a pair file's lists, e.g. a benchmark's) its lists of ``queries``; else,
+    with ``queries``, the ``topk`` db images VLAD retrieval finds for each (``feature_path``
+    holds both sides' descriptors, and the map must have been made from it); else, for the
+    db images themselves, their ``topk`` most covisible images in the map.
+    """
+    if given is not None:
+        pairs = for_queries(given, queries) if queries is not None else {
+            q: list(dbs) for q, dbs in given.items()}
+    elif queries is not None:
+        if feature_path is None:
+            raise DgclocError("retrieval needs the features file (--features)")
+        _, scene_map = load_inputs(feature_path, map_path)
+        pairs = retrieval_pairs(feature_path, list(queries), scene_map.image_names, topk,
+                                progress=progress)
+    else:
+        scene_map = map_path if isinstance(map_path, SceneMap) else SceneMap.load(map_path)
+        pairs = covisibility_pairs(scene_map, topk)
+    write_pairs(output, pairs)
+    return pairs

@@ -1,7 +1,9 @@
-"""A whole localization run on a generic scene: every stage, reusing finished ones.
+"""A whole localization run: every stage in one work directory, reusing finished ones.
 
-Inputs: an image folder, a COLMAP model of the database images, queries (a list with
-intrinsics, or images held out of the model), optionally a pair file and ground truth.
+:func:`run` takes a generic scene: an image folder, a COLMAP model of the database images
+(read once), queries (a list with intrinsics, or images held out of the model), optionally a
+pair file and ground truth. :func:`run_benchmark_scene` takes a benchmark scene under its
+protocol; both go through :func:`run_scene`, which calls each stage's module.
 Outputs in the work directory (hloc names where hloc has one)::
 
     features.h5  map.h5  pairs-query.txt  matches-<matcher>.h5
@@ -17,41 +19,34 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+import pycolmap
 from rich.console import Console
-from rich.progress import track
 
 from . import features as extract_stage
+from . import layout, matchers, scene_map
 from . import match as match_stage
-from . import matchers, scene_map
+from . import pairs as pairs_stage
 from .errors import DgclocError
 from .evaluation import DEFAULT_THRESHOLDS, check_gt_coverage, evaluate_poses
 from .geometry import Camera, Rigid3d
 from .io.atomic import write_text_atomic
-from .io.features import check_image_size, list_h5_names, read_features
-from .io.matches import read_all_matches
-from .io.text import read_pairs, read_poses, read_query_list, write_pairs, write_poses
-from .localize import PnPConfig, PoseResult, estimate_pose
+from .io.features import list_h5_names
+from .io.text import read_pairs, read_poses, read_query_list, write_poses, write_query_list
+from .localize import localize_all, write_pose_outputs
 from .log import logger
-from .options import COUNT, bounded, check_fields
-from .pairs import retrieval_pairs
-from .provenance import (
-    Provenance,
-    existing_fingerprint,
-    file_digest,
-    fingerprint,
-    read_h5_file,
-    require_input,
-)
-from .report import print_report, write_report
+from .options import COUNT, POSITIVE, bounded, check_fields
+from .pnp import PnPConfig, PoseResult, configure
+from .provenance import Provenance, existing_fingerprint, file_digest, fingerprint
+from .report import JSON_NAME, plural, print_report, write_report
 from .scene_map import SceneMap
-from .verification import VerifyConfig, default_for, support_images
-from .verification import verify as verify_pose
+from .verification import VerifyConfig, default_for
 
-STAGES_FILE = "stages.json"
+if TYPE_CHECKING:
+    from .datasets.base import SceneInputs
 
 
 @dataclass
@@ -63,9 +58,15 @@ class RunConfig:
     pnp: PnPConfig = field(default_factory=PnPConfig)
     verify: VerifyConfig | None = None  # None: the matcher's rule (verification.DEFAULTS)
     units: str = "scene units"
+    # dgcgnn: first adapt the weights to the map's database images for this many minutes
+    # (dgcloc.adapt), cached in the work directory under the map's fingerprint.
+    adapt_minutes: float | None = bounded(None, POSITIVE, "--adapt-minutes")
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.adapt_minutes is not None and self.matcher != "dgcgnn":
+            raise DgclocError(f"--adapt-minutes adapts DGC-GNN; it cannot be given with "
+                              f"--matcher {self.matcher}")
 
 
 @dataclass
@@ -84,7 +85,7 @@ class _PairsBook:
     edited or replaced pair file is never taken for the retrieval's output."""
 
     def __init__(self, workdir: Path):
-        self.path = workdir / STAGES_FILE
+        self.path = workdir / layout.STAGES
         try:
             self.book = json.loads(self.path.read_text()) if self.path.exists() else {}
         except (OSError, ValueError):
@@ -101,10 +102,13 @@ class _PairsBook:
 
 
 def holdout_queries(
-    model_dir: Path, names: Sequence[str]
+    model_dir: Path, names: Sequence[str], model: pycolmap.Reconstruction | None = None
 ) -> tuple[dict[str, Camera], dict[str, Rigid3d]]:
-    """Cameras and model poses of images held out of a model, as queries + ground truth."""
-    rec = scene_map.read_model(model_dir)
+    """Cameras and model poses of images held out of a model, as queries + ground truth.
+
+    ``model`` is the model already read from ``model_dir``, so a run reads it once.
+    """
+    rec = model if model is not None else scene_map.read_model(model_dir)
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
     cameras, poses = {}, {}
     for name in names:
@@ -116,103 +120,14 @@ def holdout_queries(
     return cameras, poses
 
 
-def localize_all(
-    feature_path: Path,
-    map_path: Path | SceneMap,
-    matches_path: Path,
-    queries: Mapping[str, Camera],
-    conf: PnPConfig,
-    progress: bool = True,
-    verify: VerifyConfig | None = None,
-) -> tuple[list[PoseResult], dict[str, str]]:
-    """PnP and verification for every query; also returns the fingerprints of the stage
-    files it used. A pose that fails ``verify`` is a failure with its reasons (and kept in the
-    result as ``rejected_pose``); ``verify.enabled=False`` accepts every estimated pose.
-
-    The matches file must have been made from these features and this map, and with the
-    same query cameras: anything else would give confident poses from mismatched data.
-    """
-    features_prov, smap = match_stage.load_inputs(feature_path, map_path)
-    matches_prov = read_h5_file(matches_path, "match")
-    verify = verify or default_for(matches_prov.settings.get("matcher", {}).get("name", ""))
-    require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
-    where = map_path if not isinstance(map_path, SceneMap) else Path("map.h5")
-    require_input(matches_prov, matches_path, "map", smap.provenance, where)
-    matched_cameras = matches_prov.settings.get("queries", {})
-    all_matches = read_all_matches(matches_path)
-    results = []
-    for name in track(list(queries), description="localize", disable=not progress):
-        if name not in all_matches:
-            raise DgclocError(f"query {name!r} is not in the matches file", matches_path)
-        if matched_cameras.get(name) != queries[name].to_tokens():
-            raise DgclocError(
-                f"query {name!r} was matched with another camera ({matched_cameras.get(name)}) "
-                "than the query list gives: use the query list of the match step",
-                matches_path)
-        m = all_matches[name]
-        features = read_features(feature_path, name, with_descriptors=False)
-        check_image_size(name, queries[name], features, feature_path)
-        if len(m) and int(m.keypoint_index.max()) >= len(features):
-            raise DgclocError(f"query {name!r}: matches refer to keypoints the features file "
-                              "does not have", matches_path)
-        points = match_stage.point_index_by_id(smap, m.point3D_id)
-        result = localize_query(name, features.keypoints[m.keypoint_index], points, smap,
-                                m.db_images, queries[name], features.image_size, conf, verify)
-        results.append(result)
-    inputs = {"features": features_prov.fingerprint, "map": smap.provenance.fingerprint,
-              "matches": matches_prov.fingerprint}
-    return results, inputs
-
-
-def localize_query(
-    name: str,
-    keypoints: np.ndarray,
-    points: np.ndarray,
-    smap: SceneMap,
-    db_images: Sequence[str],
-    camera: Camera,
-    image_size: tuple[int, int],
-    conf: PnPConfig,
-    verify: VerifyConfig,
-) -> PoseResult:
-    """PnP on one query's matches (keypoints ↔ map point indices), then verification.
-
-    The verification is always recorded; the pose is refused only when ``verify.enabled``.
-    """
-    result = estimate_pose(name, keypoints, smap.xyz[points], camera, conf)
-    if not result.success:
-        return result
-    db = smap.image_indices(db_images)
-    inlier_points = np.unique(points[result.inlier_mask])
-    support = support_images(inlier_points, smap.track_offsets, smap.track_image, db)
-    rest = ~result.inlier_mask
-    rival = estimate_pose(name, keypoints[rest], smap.xyz[points[rest]], camera,
-                          replace(conf, local_optimization=False))
-    result.verification = verify_pose(keypoints, result.inlier_mask, image_size, support,
-                                      verify.grid, rival.num_inliers)
-    return result.verified(verify)
-
-
-def log_path_for(poses_path: Path) -> Path:
-    """``poses.txt`` → ``poses_log.json``; ``poses-dgcgnn.txt`` → ``poses-dgcgnn_log.json``."""
-    return poses_path.with_name(f"{poses_path.stem}_log.json")
-
-
-def write_pose_outputs(poses_path: Path, results: Sequence[PoseResult], conf: PnPConfig,
-                       cameras: Mapping[str, Camera], inputs: Mapping[str, str],
-                       verify: VerifyConfig | None = None):
-    """``poses.txt`` (hloc results) and its log, which records what the poses came from and
-    the digest of the poses file, so a report never pairs a log with other poses."""
-    poses_path = Path(poses_path)
-    verify = verify or VerifyConfig()
-    log_path = log_path_for(poses_path)
-    write_poses(poses_path, {r.name: r.cam_from_world for r in results if r.success})
-    records = [{**r.log_record(), "camera": asdict(cameras[r.name])} for r in results]
-    prov = Provenance.create("localize", {"pnp": asdict(conf), "verify": asdict(verify)}, inputs)
-    log = {"pnp": asdict(conf), "verify": asdict(verify), "provenance": asdict(prov),
-           "poses_sha256": file_digest(poses_path), "queries": records}
-    write_text_atomic(log_path, json.dumps(log, indent=2))
-    return poses_path, log_path
+def write_holdout_queries(model_dir: Path, names: Sequence[str], folder: Path) -> tuple[Path, Path]:
+    """``queries.txt`` and ``gt_poses.txt`` of images held out of a model, in ``folder``:
+    what the stages after a map built with ``--holdout`` localize and are scored against."""
+    cameras, gt = holdout_queries(model_dir, names)
+    queries, gt_path = Path(folder) / layout.QUERIES, Path(folder) / layout.GT_POSES
+    write_query_list(queries, cameras)
+    write_poses(gt_path, gt)
+    return queries, gt_path
 
 
 @dataclass
@@ -233,6 +148,8 @@ class Scene:
     pairs: dict[str, list[str]] | None = None
     thresholds: tuple = DEFAULT_THRESHOLDS
     notes: list[str] = field(default_factory=list)
+    sfm: Path | None = None  # the database images' COLMAP model, when the map comes from one
+    holdout: list[str] = field(default_factory=list)  # images of ``sfm`` that are queries
 
 
 def run(
@@ -254,8 +171,10 @@ def run(
     gt_poses: dict[str, Rigid3d] = {}
     if holdout and queries is not None:
         raise DgclocError("give either --queries or --holdout, not both")
+    model = None  # the COLMAP model, read once for the whole run
     if holdout:
-        query_cams, gt_poses = holdout_queries(sfm, holdout)
+        model = scene_map.read_model(sfm)
+        query_cams, gt_poses = holdout_queries(sfm, holdout, model)
     elif queries is not None:
         query_cams = read_query_list(queries)
     else:
@@ -265,11 +184,10 @@ def run(
         check_gt_coverage(query_cams, gt_poses, gt)
     retrieval = None
     if pairs is not None:
-        retrieval = read_pairs(pairs)
-        missing = [q for q in query_cams if q not in retrieval]
-        if missing:
-            raise DgclocError(f"no pairs for query {missing[0]!r}", pairs)
-    db_names = sorted(im.name for im in scene_map.read_model(sfm).images.values() if im.has_pose)
+        retrieval = pairs_stage.for_queries(read_pairs(pairs), query_cams, pairs)
+    if model is None:
+        model = scene_map.read_model(sfm)
+    db_names = sorted(im.name for im in model.images.values() if im.has_pose)
     db_names = [n for n in db_names if n not in set(holdout)]
     in_model = sorted(set(query_cams) & set(db_names))
     if in_model:
@@ -279,19 +197,16 @@ def run(
             "--holdout to localize model images honestly")
 
     def build(feature_path: Path) -> SceneMap:
-        smap = scene_map.build_map(scene_map.read_model(sfm), feature_path, holdout, progress)
+        smap = scene_map.build_map(model, feature_path, holdout, progress)
         scene_map.check_not_empty(smap, sfm, holdout)
         return smap
 
     scene = Scene(
         images=Path(images), db_names=db_names, queries=query_cams, build_map=build,
         map_settings=scene_map.map_settings(sfm, holdout), gt=gt_poses, pairs=retrieval,
+        sfm=Path(sfm), holdout=holdout,
     )
     return run_scene(scene, workdir, conf, title, progress, console)
-
-
-def plural(n: int, one: str, many: str) -> str:
-    return f"{n} {one if n == 1 else many}"
 
 
 def run_scene(
@@ -312,7 +227,7 @@ def run_scene(
     query_cams = scene.queries
 
     t = time.perf_counter()
-    feature_path = workdir / "features.h5"
+    feature_path = workdir / layout.FEATURES
     extract_conf = extract_stage.with_max_keypoints(
         extract_stage.confs["sift"], conf.max_keypoints
     )
@@ -325,7 +240,7 @@ def run_scene(
     timings["extract"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    map_path = workdir / "map.h5"
+    map_path = workdir / layout.MAP
     map_prov = Provenance.create("map", scene.map_settings,
                                  {"features": features_prov.fingerprint})
     if existing_fingerprint(map_path, "map") == map_prov.fingerprint:
@@ -337,26 +252,31 @@ def run_scene(
     timings["map"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    pairs_path = workdir / "pairs-query.txt"
+    pairs_path = workdir / layout.QUERY_PAIRS
     book = _PairsBook(workdir)
     if scene.pairs is not None:
-        retrieval = {q: scene.pairs[q] for q in query_cams}
-        write_pairs(pairs_path, retrieval)
+        retrieval = pairs_stage.main(pairs_path, smap, queries=list(query_cams),
+                                     given=scene.pairs)
         book.record(pairs_path, fingerprint(given=retrieval))
     else:
         fp_pairs = fingerprint(map=map_prov.fingerprint, queries=sorted(query_cams),
                                topk=conf.topk)
         if not book.fresh(pairs_path, fp_pairs):
-            retrieval = retrieval_pairs(feature_path, list(query_cams), smap.image_names,
-                                        conf.topk)
-            write_pairs(pairs_path, retrieval)
+            pairs_stage.main(pairs_path, smap, feature_path, list(query_cams), conf.topk)
             book.record(pairs_path, fp_pairs)
         retrieval = read_pairs(pairs_path)
     timings["pairs"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    matches_path = workdir / f"matches-{conf.matcher}.h5"
-    matcher = matchers.create(conf.matcher, **conf.matcher_options)
+    matches_path = workdir / layout.matches(conf.matcher)
+    options = dict(conf.matcher_options)
+    if conf.adapt_minutes is not None:
+        options["weights"] = adapted_weights(scene, workdir, map_prov.fingerprint,
+                                             conf.adapt_minutes, options.get("weights"),
+                                             progress, console)
+        timings["adapt"] = time.perf_counter() - t
+        t = time.perf_counter()
+    matcher = matchers.create(conf.matcher, **options)
     lists = match_stage.topk_lists(retrieval, query_cams, smap, conf.topk, str(pairs_path))
     expected = match_stage.provenance(features_prov, smap, lists, matcher, conf.topk,
                                       query_cams)
@@ -369,7 +289,7 @@ def run_scene(
     verify = conf.verify or default_for(conf.matcher)
     results, inputs = localize_all(feature_path, smap, matches_path, query_cams, conf.pnp,
                                    progress, verify)
-    poses_path, log_path = write_pose_outputs(workdir / "poses.txt", results, conf.pnp,
+    poses_path, log_path = write_pose_outputs(workdir / layout.POSES, results, conf.pnp,
                                               query_cams, inputs, verify)
     timings["localize"] = time.perf_counter() - t
 
@@ -377,7 +297,7 @@ def run_scene(
     extra = run_facts(smap, map_path, results, conf)
     extra["images"] = str(scene.images.resolve())
     extra["provenance"] = inputs
-    report_path = workdir / "report.json"
+    report_path = workdir / JSON_NAME
     if scene.gt:
         evaluation = evaluate_poses(
             {r.name: r.cam_from_world for r in results}, scene.gt, list(query_cams),
@@ -394,6 +314,22 @@ def run_scene(
     return RunOutputs(workdir, poses_path, log_path, report_path, results, timings)
 
 
+def adapted_weights(scene: Scene, workdir: Path, map_fingerprint: str, minutes: float,
+                    start: Path | None, progress: bool, console: Console) -> Path:
+    """DGC-GNN weights adapted to the scene's map (``adapted-<map>-<N>min.pt`` in the work
+    directory; an existing one of the same run and budget is reused)."""
+    from . import adapt
+
+    if scene.sfm is None:
+        raise DgclocError("--adapt-minutes needs the map's SfM model (this route builds the "
+                          "map without one)")
+    weights = workdir / f"adapted-{map_fingerprint[:12]}-{minutes:g}min.pt"
+    adapt.main(scene.images, scene.sfm, weights,
+               adapt.AdaptConfig(weights=start, minutes=minutes), scene.holdout,
+               workdir=workdir / "adapt", progress=progress, console=console)
+    return weights
+
+
 def scene_from_dataset(inputs) -> Scene:
     """A :class:`Scene` from :func:`dgcloc.datasets.prepare_scene`'s inputs."""
     settings = {"dataset": inputs.dataset, "scene": inputs.scene, "route": inputs.route,
@@ -407,8 +343,36 @@ def scene_from_dataset(inputs) -> Scene:
         images=Path(inputs.images), db_names=list(inputs.db_names), queries=inputs.queries,
         build_map=inputs.build_map, map_settings=settings, gt=inputs.gt, pairs=inputs.pairs,
         thresholds=tuple(inputs.protocol.thresholds),
-        notes=[f"protocol: {inputs.protocol.name}", *notes],
+        notes=[f"protocol: {inputs.protocol.name}", *notes], sfm=inputs.sfm,
     )
+
+
+def run_benchmark_scene(
+    inputs: SceneInputs,
+    workdir: Path,
+    *,
+    matcher: str = "sift-nn",
+    matcher_options: Mapping | None = None,
+    topk: int | None = None,
+    pnp_overrides: Mapping[str, object] | None = None,
+    verify: VerifyConfig | None = None,
+    progress: bool = True,
+    console: Console | None = None,
+) -> RunOutputs:
+    """One benchmark scene (:func:`dgcloc.datasets.prepare_scene`'s inputs) under its
+    protocol: the protocol's top-k and PnP preset, with the options the user gave on top, so
+    the numbers are the protocol's unless asked otherwise."""
+    console = console or Console()
+    protocol = inputs.protocol
+    conf = RunConfig(matcher=matcher, matcher_options=dict(matcher_options or {}),
+                     topk=topk if topk is not None else protocol.topk,
+                     pnp=configure(protocol.pnp, pnp_overrides), units=inputs.units,
+                     verify=verify)
+    console.print(f"[bold]{inputs.dataset} / {inputs.scene}[/] ({protocol.name}, route "
+                  f"{inputs.route})")
+    return run_scene(scene_from_dataset(inputs), workdir, conf,
+                     title=f"{inputs.dataset} {inputs.scene} ({matcher}, {protocol.name})",
+                     progress=progress, console=console)
 
 
 def run_facts(smap: SceneMap, map_path: Path | None, results, conf: RunConfig) -> dict:

@@ -1,4 +1,4 @@
-"""Localization reports: report.json for machines, report.md + error_curves.png for people.
+"""Stage 6 — report: report.json for machines, report.md + error_curves.png for people.
 
 Both protocols of :mod:`dgcloc.evaluation` are always shown together, so a number is
 never quoted without saying how failures and translation were counted.
@@ -18,8 +18,17 @@ from rich.markup import escape
 from rich.table import Table
 
 from dgcloc.errors import DgclocError
-from dgcloc.evaluation import PROTOCOLS, Evaluation, ProtocolSummary
+from dgcloc.evaluation import (
+    DEFAULT_THRESHOLDS,
+    METRIC_PROTOCOLS,
+    Evaluation,
+    ProtocolSummary,
+    ThresholdsLike,
+    evaluate_poses,
+)
 from dgcloc.io.atomic import atomic_path, write_text_atomic
+from dgcloc.io.text import read_poses
+from dgcloc.provenance import file_digest
 
 JSON_NAME = "report.json"
 MD_NAME = "report.md"
@@ -39,6 +48,47 @@ PROTOCOL_NOTES = {
         "and recall counts successful queries below the thresholds divided by all queries."
     ),
 }
+
+
+def main(
+    poses: Path,
+    gt: Path,
+    output: Path,
+    *,
+    queries: Sequence[str] | None = None,
+    thresholds: ThresholdsLike = DEFAULT_THRESHOLDS,
+    title: str = "dgcloc report",
+    units: str = "scene units",
+    log: Path | None = None,
+    console: Console | None = None,
+) -> dict[str, Path]:
+    """Evaluate a poses file against the ground truth (``queries``: only these, by default
+    every image of ``gt``) and write the report files into ``output``.
+
+    With the poses' ``log`` the report also gives the summed PnP time; a log written beside
+    other poses is refused, since its numbers would describe another run.
+    """
+    timings = None
+    if log is not None:
+        pose_log = read_pose_log(log)
+        if pose_log.get("poses_sha256") != file_digest(poses):
+            raise DgclocError(f"this log belongs to other poses than {poses} (give the log "
+                              "written beside them)", log)
+        timings = {"localize": localize_time(pose_log)}
+    evaluation = evaluate_poses(read_poses(poses), read_poses(gt), queries, thresholds, gt_path=gt)
+    paths = write_report(evaluation, output, title=title, units=units, timings=timings)
+    print_report(evaluation, title=title, units=units, console=console, timings=timings)
+    return paths
+
+
+def plural(n: int, one: str, many: str) -> str:
+    return f"{n} {one if n == 1 else many}"
+
+
+def localized(results: Sequence) -> str:
+    """``localized 3 of 5 queries``: the line every localization prints of its results."""
+    n_ok = sum(r.success for r in results)
+    return f"localized {n_ok} of {plural(len(results), 'query', 'queries')}"
 
 
 def write_report(
@@ -101,7 +151,7 @@ def load_report(path: Path) -> dict:
 
 
 def read_pose_log(path: Path) -> dict:
-    """Read and check a poses_log.json (``pipeline.write_pose_outputs``), so a wrong file
+    """Read and check a poses_log.json (``localize.write_pose_outputs``), so a wrong file
     stops with one line instead of a traceback wherever the log is used."""
     path = Path(path)
     log = _read_json(path, "pose log")
@@ -161,7 +211,7 @@ def print_report(
     console = console or Console()
     table = Table(title=escape(title))
     table.add_column("metric")
-    for p in PROTOCOLS:
+    for p in METRIC_PROTOCOLS:
         table.add_column(p, justify="right")
     for label, values in _summary_rows(evaluation, units):
         table.add_row(escape(label), *values)
@@ -182,7 +232,7 @@ def print_report(
 
 
 def comparison_table(
-    rows: Mapping[str, Evaluation], units: str, protocols: Sequence[str] = PROTOCOLS
+    rows: Mapping[str, Evaluation], units: str, protocols: Sequence[str] = METRIC_PROTOCOLS
 ) -> str:
     """Markdown table comparing several runs (e.g. two matchers) on the same thresholds."""
     if not rows:
@@ -207,7 +257,7 @@ def comparison_table(
 
 
 def _summary_rows(evaluation: Evaluation, units: str) -> list[tuple[str, list[str]]]:
-    summaries: list[ProtocolSummary] = [evaluation.summary(p) for p in PROTOCOLS]
+    summaries: list[ProtocolSummary] = [evaluation.summary(p) for p in METRIC_PROTOCOLS]
     rows = [
         ("localized", [f"{s.n_localized} / {s.n_queries}" for s in summaries]),
         (f"median t ({units})", [_fmt(s.median_translation) for s in summaries]),
@@ -246,8 +296,8 @@ def _markdown(
         out += ["", "## Protocol notes", ""]
         out += [f"- {_md_escape(note)}" for note in notes]
     out += ["", "## Summary", ""]
-    out.append(_md_row(["metric", *PROTOCOLS]))
-    out.append(_md_row(["---", *(["---:"] * len(PROTOCOLS))]))
+    out.append(_md_row(["metric", *METRIC_PROTOCOLS]))
+    out.append(_md_row(["---", *(["---:"] * len(METRIC_PROTOCOLS))]))
     out += [_md_row([label, *values]) for label, values in _summary_rows(evaluation, units)]
     out += ["", f"![cumulative error curves]({png_name})", ""]
     if extra:

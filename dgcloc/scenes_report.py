@@ -20,15 +20,16 @@ from pathlib import Path
 
 import numpy as np
 
+from . import layout
 from .errors import DgclocError
 from .evaluation import Evaluation
 from .geometry import Camera
 from .io.atomic import write_text_atomic
 from .io.features import read_features
 from .io.matches import read_all_matches
-from .localize import PnPConfig, estimate_pose
 from .match import points_by_id
-from .report import clean_notes, load_report, read_pose_log
+from .pnp import PnPConfig, estimate_pose
+from .report import JSON_NAME, PNG_NAME, clean_notes, load_report, read_pose_log
 from .scene_map import SceneMap
 from .visualize import save_match_figure
 
@@ -52,7 +53,7 @@ class SceneRun:
 
     @classmethod
     def load(cls, name: str, workdir: Path) -> SceneRun:
-        path = Path(workdir) / "report.json"
+        path = Path(workdir) / JSON_NAME
         record = load_report(path)
         if record.get("queries") is None:
             raise DgclocError("run has no evaluation (no ground truth)", workdir)
@@ -170,7 +171,7 @@ def pick_queries(run: SceneRun, count: int) -> list[str]:
 def draw_queries(run: SceneRun, names: Sequence[str], out_dir: Path, images: Path) -> list[Path]:
     """Match pictures of ``names`` from the run's files; RANSAC is seeded, so re-running it
     on the stored matches gives the run's own inliers and pose."""
-    log_path = run.workdir / "poses_log.json"
+    log_path = layout.log_for(run.workdir / layout.POSES)
     log = read_pose_log(log_path)
     try:
         cameras = {q["name"]: Camera(**q["camera"]) for q in log["queries"] if "camera" in q}
@@ -179,14 +180,14 @@ def draw_queries(run: SceneRun, names: Sequence[str], out_dir: Path, images: Pat
         raise DgclocError("the cameras or PnP settings in this pose log cannot be read",
                           log_path) from None
     matcher = run.extra.get("matcher", "sift-nn")
-    matches = read_all_matches(run.workdir / f"matches-{matcher}.h5")
-    smap = SceneMap.load(run.workdir / "map.h5")
+    matches = read_all_matches(run.workdir / layout.matches(matcher))
+    smap = SceneMap.load(run.workdir / layout.MAP)
     paths = []
     for name in names:
         if name not in cameras or name not in matches:
             continue
         m = matches[name]
-        keypoints = read_features(run.workdir / "features.h5", name).keypoints[m.keypoint_index]
+        keypoints = read_features(run.workdir / layout.FEATURES, name).keypoints[m.keypoint_index]
         xyz = points_by_id(smap, m.point3D_id)
         res = estimate_pose(name, keypoints, xyz, cameras[name], pnp)
         path = out_dir / f"matches_{run.name}_{name.replace('/', '_')}.png"
@@ -222,7 +223,7 @@ def write_scenes_report(
     md += notes_section(loaded)
     md += ["## Recall (hloc protocol)", "", recall_table(loaded), "", "## Error curves", ""]
     for run in loaded:
-        png = run.workdir / "error_curves.png"
+        png = run.workdir / PNG_NAME
         if png.exists():
             target = out_dir / f"error_curves_{run.name}.png"
             target.write_bytes(png.read_bytes())

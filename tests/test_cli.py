@@ -1,5 +1,9 @@
-"""Bad input through the real command line: one line naming the file, exit 1, no output."""
+"""The command line in-process (``CliRunner``): bad input is one line naming the file, exit 1,
+no output; each stage finds its inputs from a work directory or a benchmark scene's name.
+Subprocesses only where the process is the point: the entry point, and what it imports."""
 
+import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -9,22 +13,34 @@ import numpy as np
 import pycolmap
 import pytest
 from builders import make_features, toy_map, write_features_file
+from conftest import shared_path
+from typer.testing import CliRunner
+
+from dgcloc.cli import app
+from dgcloc.io.text import read_poses
+
+STAIRS = ("data", "real", "7scenes_stairs_kapture")
+MAUPERTUIS = ("data", "real", "maupertuis_colmap_kapture")
 
 
-def dgcloc(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "dgcloc.cli", *map(str, args)],
-        capture_output=True, text=True, cwd=cwd, timeout=120,
-    )
+def dgcloc(*args, env=None):
+    return CliRunner().invoke(app, [str(a) for a in args], env=env)
 
 
-def assert_clean_error(proc, *fragments):
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("error:") and "Traceback" not in proc.stderr
+def error_line(result) -> str:
+    """The one ``error:`` line of a refused command (exit 1, no traceback)."""
+    assert result.exit_code == 1, result.output
+    assert isinstance(result.exception, SystemExit), result.exception
+    lines = [ln for ln in result.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error:") and "Traceback" not in result.output
+    return lines[0]
+
+
+def assert_clean_error(result, *fragments):
+    line = error_line(result)
     for fragment in fragments:
-        assert str(fragment) in lines[0], lines[0]
+        assert str(fragment) in line, line
 
 
 @pytest.fixture
@@ -38,10 +54,18 @@ def workdir(tmp_path, rng):
 
 
 def test_help_lists_subcommands():
-    proc = dgcloc("--help")
-    assert proc.returncode == 0
+    result = dgcloc("--help")
+    assert result.exit_code == 0
     for cmd in ("extract", "map", "pairs", "match", "localize", "report", "demo"):
-        assert cmd in proc.stdout
+        assert cmd in result.stdout
+
+
+def test_usage_error_names_the_help_to_read():
+    result = dgcloc("localize", "--topk", "abc")
+    lines = result.stderr.strip().splitlines()
+    assert result.exit_code == 2 and len(lines) == 1
+    assert "Invalid value for '--topk'" in lines[0] and "`dgcloc localize --help`" in lines[0]
+    assert "`dgcloc data --help`" in dgcloc("data", "foo").stderr
 
 
 @pytest.mark.parametrize("case", ["missing", "unreadable", "no-keypoints"])
@@ -55,11 +79,11 @@ def test_extract_bad_image(tmp_path, case):
     elif case == "no-keypoints":
         cv2.imwrite(str(images / "bad.png"), np.zeros((40, 40), np.uint8))
     (tmp_path / "list.txt").write_text("ok.png\nbad.png\n")
-    proc = dgcloc("extract", "--images", images, "--image-list", tmp_path / "list.txt",
-                  "--workdir", tmp_path)
+    result = dgcloc("extract", "--images", images, "--image-list", tmp_path / "list.txt",
+                    "--workdir", tmp_path)
     msg = {"missing": "image not found", "unreadable": "cannot read image",
            "no-keypoints": "no keypoints"}[case]
-    assert_clean_error(proc, images / "bad.png", msg)
+    assert_clean_error(result, images / "bad.png", msg)
     assert not (tmp_path / "features.h5").exists()
 
 
@@ -67,14 +91,14 @@ def test_map_model_without_points(tmp_path):
     model = tmp_path / "model"
     model.mkdir()
     pycolmap.Reconstruction().write(model)
-    proc = dgcloc("map", "--sfm", model, "--workdir", tmp_path)
-    assert_clean_error(proc, model, "no 3D points")
+    result = dgcloc("map", "--sfm", model, "--workdir", tmp_path)
+    assert_clean_error(result, model, "no 3D points")
     assert not (tmp_path / "map.h5").exists()
 
 
 def test_match_query_missing_from_features(workdir):
-    proc = dgcloc("match", "--queries", workdir / "queries.txt", "--workdir", workdir)
-    assert_clean_error(proc, workdir / "features.h5", "'q.jpg' is not in the features file")
+    result = dgcloc("match", "--queries", workdir / "queries.txt", "--workdir", workdir)
+    assert_clean_error(result, workdir / "features.h5", "'q.jpg' is not in the features file")
     assert not (workdir / "matches-sift-nn.h5").exists()
 
 
@@ -91,8 +115,8 @@ def test_match_malformed_inputs(workdir, which, text, msg):
     bad.write_text(text)
     queries = bad if which == "queries" else workdir / "queries.txt"
     pairs = bad if which == "pairs" else workdir / "pairs-query.txt"
-    proc = dgcloc("match", "--workdir", workdir, "--queries", queries, "--pairs", pairs)
-    assert_clean_error(proc, bad, msg)
+    result = dgcloc("match", "--workdir", workdir, "--queries", queries, "--pairs", pairs)
+    assert_clean_error(result, bad, msg)
     assert not (workdir / "matches-sift-nn.h5").exists()
 
 
@@ -101,14 +125,14 @@ def test_report_malformed_pose_file(tmp_path):
     gt.write_text("q.jpg 1 0 0 0 0 0 0\n")
     bad = tmp_path / "poses.txt"
     bad.write_text("q.jpg 1 0 0 0 0 0\n")
-    proc = dgcloc("report", "--poses", bad, "--gt", gt, "--output", tmp_path / "rep")
-    assert_clean_error(proc, bad, "line 1")
+    result = dgcloc("report", "--poses", bad, "--gt", gt, "--output", tmp_path / "rep")
+    assert_clean_error(result, bad, "line 1")
     assert not (tmp_path / "rep" / "report.json").exists()
 
 
 def test_missing_input_file(tmp_path):
-    proc = dgcloc("map", "--info", tmp_path / "nope.h5")
-    assert_clean_error(proc, tmp_path / "nope.h5", "file not found")
+    assert_clean_error(dgcloc("map", "--info", tmp_path / "nope.h5"), tmp_path / "nope.h5",
+                       "file not found")
 
 
 def test_data_triangulate_bad_inputs(tmp_path):
@@ -129,8 +153,8 @@ def test_evaluate_matching_k_needs_grouped_samples(tmp_path):
                               "--output", tmp_path / "out"), "none.h5")
     cache = tmp_path / "syn.h5"
     textures = Path(package.__file__).parent / "data" / "sacre_coeur"
-    proc = dgcloc("train-data", "synthetic", "--output", cache, "-n", 2, "--textures", textures)
-    assert proc.returncode == 0, proc.stderr
+    result = dgcloc("train-data", "synthetic", "--output", cache, "-n", 2, "--textures", textures)
+    assert result.exit_code == 0, result.output
     for k, fragment in ((10, "--db-per-query"), (0, "--k must be an integer ≥ 1")):
         assert_clean_error(dgcloc("evaluate-matching", "--samples", cache, "--output",
                                   tmp_path / "out", "--k", k), fragment)
@@ -143,3 +167,103 @@ def test_weights_export_bad_inputs(tmp_path):
     other.write_text("not a checkpoint")
     assert_clean_error(dgcloc("weights", "export", other, tmp_path / "w.pt"), "other.ckpt")
     assert not (tmp_path / "w.pt").exists()
+
+
+# -- defaults: a work directory's files, a benchmark scene's name -------------------------
+
+
+def test_stages_run_from_the_workdir_alone(tmp_path):
+    """extract → map --holdout → pairs → match → localize → report, each given only what it
+    cannot find in the work directory; the results are those of the explicit commands."""
+    data = shared_path(*MAUPERTUIS)
+    work = tmp_path / "w"
+    assert_clean_error(dgcloc("extract", "--workdir", work), "give --images DIR")
+    for args in (["extract", "--images", data / "images"],
+                 ["map", "--sfm", data / "reconstruction", "--holdout", "01.jpg"],
+                 ["pairs", "--queries", work / "queries.txt"]):
+        result = dgcloc(*args, "--workdir", work)
+        assert result.exit_code == 0, result.output
+    assert dgcloc("extract", "--workdir", work).exit_code == 0  # its own image folder again
+    assert_clean_error(dgcloc("match", "--workdir", tmp_path), "give --queries",
+                       "has no queries.txt")
+    for args in (["match", "--topk", 2], ["localize", "--no-verify"], ["report"]):
+        result = dgcloc(*args, "--workdir", work)
+        assert result.exit_code == 0, result.output
+    assert (work / "matches-sift-nn.h5").exists()
+    assert list(read_poses(work / "poses-sift-nn.txt")) == ["01.jpg"]
+    report = json.loads((work / "report-sift-nn" / "report.json").read_text())
+    assert report["hloc"]["n_queries"] == 1 and "localize" in report["timings"]
+    explicit = dgcloc("localize", "--matches", work / "matches-sift-nn.h5", "--queries",
+                      work / "queries.txt", "--no-verify", "--workdir", work, "--output",
+                      tmp_path / "explicit.txt")
+    assert explicit.exit_code == 0, explicit.output
+    assert (tmp_path / "explicit.txt").read_text() == (work / "poses-sift-nn.txt").read_text()
+    (work / "gt_poses.txt").unlink()
+    assert_clean_error(dgcloc("report", "--workdir", work), "give --gt", "gt_poses.txt")
+
+
+@pytest.fixture
+def data_root(tmp_path, monkeypatch):
+    """``$DGCLOC_DATA`` holding ``7scenes/stairs`` (the shared sample, no SfM model), with
+    the current folder a fresh one."""
+    root = tmp_path / "data"
+    shutil.copytree(shared_path(*STAIRS), root / "7scenes" / "stairs")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("DGCLOC_DATA", str(root))
+    return root
+
+
+def test_a_scene_name_is_enough_or_says_what_is_missing(data_root):
+    """`dgcloc localize --scene stairs` finds the dataset and its root; the SfM route's
+    missing model is listed as `dgcloc data check` lists it, with where to get it."""
+    result = dgcloc("localize", "--scene", "stairs")
+    line = error_line(result)
+    assert "file(s) needed by the sfm route are missing under" in line, line
+    assert str(data_root / "7scenes") in line
+    assert "SfM model" in result.stdout and "dgcloc data triangulate" in result.stdout
+    assert not Path("outputs").exists() or not any(Path("outputs").rglob("poses.txt"))
+    assert_clean_error(dgcloc("localize", "--scene", "atlantis"), "unknown scene 'atlantis'",
+                       "7scenes: chess", "cambridge: ")
+    assert_clean_error(dgcloc("localize", "--scene", "all"), "--scene all needs --dataset")
+    assert_clean_error(dgcloc("localize", "--scene", "KingsCollege"), "dataset root not found",
+                       data_root / "cambridge", "DGCLOC_DATA")
+
+
+def test_whole_scene_run_imports_no_torch_and_writes_to_the_default_folder(data_root):
+    """Through the console entry point: `dgcloc --help`, `dgcloc data triangulate --scene
+    stairs` (the SfM model the shared sample lacks), then `dgcloc localize --scene stairs`
+    (7Scenes found from the scene name, data from $DGCLOC_DATA, outputs in
+    outputs/7scenes/stairs of the current folder) with sift-nn, never importing torch."""
+    script = (
+        "import sys\n"
+        "from dgcloc.cli import main\n"
+        "for argv in (['--help'], ['data', 'triangulate', '--scene', 'stairs'],\n"
+        "             ['localize', '--scene', 'stairs', '--matcher', 'sift-nn']):\n"
+        "    sys.argv = ['dgcloc', *argv]\n"
+        "    try:\n"
+        "        main()\n"
+        "    except SystemExit as stop:\n"
+        "        assert stop.code in (0, None), f'{argv}: exit {stop.code}'\n"
+        "    assert 'torch' not in sys.modules, f'{argv}: torch imported'\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = Path("outputs/7scenes/stairs")
+    for name in ("features.h5", "map.h5", "matches-sift-nn.h5", "poses_log.json", "report.json"):
+        assert (out / name).is_file(), name
+    assert json.loads((out / "report.json").read_text())["hloc"]["n_queries"] > 0
+    assert f"→ {out / 'poses.txt'}" in proc.stdout
+
+
+def test_entry_point_errors_are_one_line_with_exit_codes():
+    """The installed `dgcloc` script and `python -m dgcloc.cli`: one error line, exit 1 for
+    a user error, 2 for a usage error."""
+    script = Path(sys.executable).parent / "dgcloc"
+    for command in ([str(script)], [sys.executable, "-m", "dgcloc.cli"]):
+        proc = subprocess.run([*command, "map", "--info", "/nonexistent/map.h5"],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 1 and proc.stderr.count("\n") == 1, proc.stderr
+        assert proc.stderr.startswith("error: /nonexistent/map.h5")
+    proc = subprocess.run([str(script), "localize", "--topk", "abc"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from dgcloc.geometry import Camera, Rigid3d, quat_wxyz_to_rotmat
-from dgcloc.localize import PnPConfig, confs, estimate_pose
+from dgcloc.pnp import PnPConfig, confs, estimate_pose, refine_cauchy
 
 CAMERA = Camera("SIMPLE_RADIAL", 1024, 768, (800.0, 512.0, 384.0, -0.03))
 
@@ -68,3 +68,41 @@ def test_pure_outliers_fail(rng):
     res = estimate_pose("q", kp[:12], xyz[:12], CAMERA, PnPConfig(max_error_px=0.5,
                                                                     min_inliers=10))
     assert not res.success
+
+
+def test_cauchy_refinement_minimises_the_per_match_loss(rng):
+    """refine_cauchy reaches at least the minimum that scipy's generic solver finds for the
+    same per-match Cauchy cost (loss on the whole 2D error), from a perturbed start."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    world = rng.uniform(-1, 1, (300, 3)) + [0, 0, 5]
+    truth = np.r_[0.1, -0.2, 0.05, 0.1, 0.2, 0.3]
+    projected = cv2.projectPoints(world, truth[:3], truth[3:], np.eye(3), None)[0].reshape(-1, 2)
+    bearings = projected + rng.normal(0, 1 / 700, projected.shape)
+    bearings[:100] += rng.uniform(-0.02, 0.02, (100, 2))  # outliers up to 14 px
+    scale = 1 / 700
+
+    def norms(p):
+        proj = cv2.projectPoints(world, p[:3], p[3:], np.eye(3), None)[0].reshape(-1, 2)
+        return np.linalg.norm(proj - bearings, axis=1)
+
+    def cost(p):
+        return np.log1p((norms(p) / scale) ** 2).sum()
+
+    start = truth + np.r_[0.01, 0.01, -0.01, 0.02, -0.02, 0.05]
+    refined = refine_cauchy(world, bearings, start, scale)
+    generic = least_squares(norms, start, loss="cauchy", f_scale=scale, max_nfev=5000).x
+    assert cost(refined) <= cost(generic) + 1e-6
+    assert cost(refined) < 0.5 * cost(start)
+    assert np.linalg.norm(refined[3:] - truth[3:]) < 0.01
+
+
+def test_cauchy_refinement_is_exact_without_noise(rng):
+    import cv2
+
+    world = rng.uniform(-1, 1, (50, 3)) + [0, 0, 4]
+    truth = np.r_[-0.05, 0.1, 0.2, -0.3, 0.1, 0.5]
+    bearings = cv2.projectPoints(world, truth[:3], truth[3:], np.eye(3), None)[0].reshape(-1, 2)
+    refined = refine_cauchy(world, bearings, truth + 0.01, 1 / 500)
+    np.testing.assert_allclose(refined, truth, atol=1e-9)

@@ -9,7 +9,7 @@ import pytest
 from conftest import shared_path
 
 from dgcloc import demo
-from dgcloc.io.text import read_poses
+from dgcloc.io.text import read_pairs, read_poses
 from dgcloc.pipeline import RunConfig, run
 from dgcloc.scenes_report import write_scenes_report
 from dgcloc.verification import VerifyConfig
@@ -43,15 +43,20 @@ def test_generic_scene_holdout_run_and_stage_reuse(tmp_path):
     given.write_text("01.jpg 03.jpg\n")
     run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], pairs=given,
         progress=False, conf=EVERY_POSE)
-    assert (work / "pairs-query.txt").read_text() == "01.jpg 03.jpg"
+    assert read_pairs(work / "pairs-query.txt") == {"01.jpg": ["03.jpg"]}
     run(work, root / "images", root / "reconstruction", holdout=["01.jpg"], progress=False,
         conf=EVERY_POSE)
-    assert len((work / "pairs-query.txt").read_text().split("\n")) == 3
+    retrieved = read_pairs(work / "pairs-query.txt")["01.jpg"]
+    assert sorted(retrieved) == ["00.jpg", "02.jpg", "03.jpg"]  # every db image, top-10
 
     # The across-scenes report opens with the comparison table and embeds its pictures.
     md = write_scenes_report({"maupertuis": work, "again": work}, tmp_path / "rep")
     text = md.read_text()
-    assert text.splitlines()[4].startswith("| method | maupertuis | again |")
+    lines = text.splitlines()
+    first_table = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    first_section = next(i for i, line in enumerate(lines) if line.startswith("## "))
+    assert first_table < first_section
+    assert lines[first_table].startswith("| method | maupertuis | again |")
     pictures = re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)
     assert "error_curves_maupertuis.png" in pictures
     assert any(p.startswith("matches_maupertuis_01.jpg") for p in pictures)

@@ -470,8 +470,8 @@ def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
 
 def test_dataset_protocol_keeps_the_given_pnp_options():
     """With --dataset the protocol preset is the base and every given option overrides it."""
-    from dgcloc.cli import _pnp
-    from dgcloc.localize import confs
+    from dgcloc.pnp import configure as _pnp
+    from dgcloc.pnp import confs
 
     conf = _pnp("dgcgnn", {"iterations": 500, "seed": 3, "solver": None, "max_error_px": None})
     assert (conf.iterations, conf.seed) == (500, 3)
@@ -483,11 +483,11 @@ def test_dataset_protocol_keeps_the_given_pnp_options():
 @pytest.mark.slow
 def test_benchmark_notes_reach_the_report(run, tmp_path):
     """A dataset scene's protocol caveats are written into report.json and report.md."""
-    from dgcloc.datasets import PROTOCOLS, SceneInputs
+    from dgcloc.datasets import BENCHMARK_PROTOCOLS, SceneInputs
     from dgcloc.pipeline import RunConfig, run_scene, scene_from_dataset
 
     cams, gt = holdout_queries(run.model, [QUERY])
-    protocol = PROTOCOLS[("7scenes", "sfm")]
+    protocol = BENCHMARK_PROTOCOLS[("7scenes", "sfm")]
     inputs = SceneInputs(
         dataset="7scenes", scene="maupertuis", route="sfm", images=run.images, queries=cams,
         gt=gt, db_names=["00.jpg", "02.jpg", "03.jpg"], pairs=None, protocol=protocol,

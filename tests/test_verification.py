@@ -5,7 +5,7 @@ import pytest
 from builders import toy_map
 
 from dgcloc.geometry import Camera, Rigid3d, rotation_angle_deg
-from dgcloc.localize import PnPConfig, confs, estimate_pose
+from dgcloc.pnp import PnPConfig, confs, estimate_pose
 from dgcloc.verification import VerifyConfig, coverage, support_images, verify
 
 CAMERA = Camera("SIMPLE_PINHOLE", 1000, 800, (800.0, 500.0, 400.0))

@@ -1,0 +1,129 @@
+"""``dgcloc train-data`` and ``dgcloc train``: training samples and the DGC-GNN trainer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import check_count, console
+
+
+def train_data(
+    kind: Annotated[str, typer.Argument(help="sfm | rgbd | synthetic")],
+    output: Annotated[Path, typer.Option(help="Sample cache (.h5) to write or extend.")],
+    n: Annotated[int | None, typer.Option("-n", help="Number of samples (all when None).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed (same seed, same samples).")] = 0,
+    images: Annotated[
+        list[Path] | None, typer.Option(help="sfm: image folder (reconstructed unless --sfm).")
+    ] = None,
+    sfm: Annotated[list[Path] | None, typer.Option(help="sfm: COLMAP model per --images.")] = None,
+    megadepth: Annotated[Path | None, typer.Option(help="sfm: MegaDepth root.")] = None,
+    scene: Annotated[list[str] | None, typer.Option(help="sfm: MegaDepth scene id.")] = None,
+    rgbd: Annotated[list[Path] | None, typer.Option(help="rgbd: scene folder.")] = None,
+    rgbd_format: Annotated[str, typer.Option(help="rgbd: 7scenes | scannet.")] = "7scenes",
+    pairs: Annotated[Path | None, typer.Option(help="rgbd: pair file (query db).")] = None,
+    textures: Annotated[
+        list[Path] | None, typer.Option(help="synthetic: folders of photos used as textures.")
+    ] = None,
+    db_per_query: Annotated[int, typer.Option(help="Database images per query.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Start the cache afresh.")] = False,
+    trust_pickle: Annotated[
+        bool,
+        typer.Option(help="sfm: allow MegaDepth's scene_info npz, which holds pickled Python "
+                          "objects that can run code when loaded; only for files from a source "
+                          "you trust (D2-Net's preprocessing)."),
+    ] = False,
+):
+    """Build training samples (query keypoints vs. db 3D points with GT) into an h5 cache."""
+    from ..options import NON_NEGATIVE_INT, check_number
+    from ..training.cache import main as cache_main
+
+    check_count("-n", n)
+    check_number("--seed", seed, NON_NEGATIVE_INT)
+    check_count("--db-per-query", db_per_query)
+    path = cache_main(kind, output, n, seed, overwrite, trust_pickle=trust_pickle,
+                      images=images or (), sfm=sfm or (),
+                      megadepth=megadepth, scenes=scene or (), rgbd=rgbd or (),
+                      rgbd_format=rgbd_format, pairs=pairs, textures=textures or (),
+                      db_per_query=db_per_query)
+    console.print(f"samples: {path}")
+
+
+def train(
+    config: Annotated[Path, typer.Option(help="Training config (JSON; see docs/training.md).")],
+    output: Annotated[Path | None, typer.Option(help="Run folder (overrides the config).")] = None,
+    resume: Annotated[Path | None, typer.Option(help="Continue from this checkpoint.")] = None,
+    max_steps: Annotated[int | None, typer.Option(help="Stop after this many steps.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed (overrides the config).")] = None,
+):
+    """Train the DGC-GNN matcher (spec §3); also under `torchrun --nproc_per_node K`."""
+    from ..training.trainer import TrainConfig
+    from ..training.trainer import main as train_main
+
+    check_count("--max-steps", max_steps)
+    cfg = TrainConfig.from_file(config, output=str(output) if output else None,
+                                max_steps=max_steps, seed=seed)
+    summary = train_main(cfg, resume)
+    console.print_json(data=summary)
+
+
+def adapt(
+    images: Annotated[Path, typer.Option(help="The map's image folder.")],
+    sfm: Annotated[Path, typer.Option(help="The map's COLMAP model (database images).")],
+    output: Annotated[Path, typer.Option(help="Adapted weights to write (.pt), for --weights; "
+                                              "a .json/.md record and a .png curve beside.")],
+    weights: Annotated[
+        Path | None, typer.Option(help="Weights to start from (default: the shipped ones; "
+                                       "an imported or authors' checkpoint works too).")
+    ] = None,
+    minutes: Annotated[
+        float | None, typer.Option(help="Training-time budget (default: 8, unless --steps).")
+    ] = None,
+    steps: Annotated[int | None, typer.Option(help="Step budget instead of minutes.")] = None,
+    holdout: Annotated[
+        list[str] | None,
+        typer.Option(help="Images held out of the map (queries): never used. Repeatable."),
+    ] = None,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
+    batch_size: Annotated[int, typer.Option(help="Samples per step.")] = 8,
+    outlier_rate: Annotated[
+        str, typer.Option(help="Outlier ratio range drawn per sample, low,high.")
+    ] = "0.5,1.0",
+    loss: Annotated[str, typer.Option(help="OT loss: balanced | reference.")] = "balanced",
+    freeze: Annotated[
+        list[str] | None,
+        typer.Option(help="Model module kept fixed (e.g. pos_encoder). Repeatable."),
+    ] = None,
+    pairs_per_image: Annotated[
+        int, typer.Option(help="Covisible db images each db image is paired with.")
+    ] = 3,
+    seed: Annotated[int, typer.Option(help="Seed (same seed, same run).")] = 0,
+    threads: Annotated[
+        int | None, typer.Option(help="CPU threads (1: bit-reproducible).")
+    ] = None,
+    workdir: Annotated[
+        Path | None, typer.Option(help="Samples and checkpoints (default: <output>_adapt/).")
+    ] = None,
+):
+    """Fine-tune DGC-GNN on the map's own database images (no query image is used);
+    rerunning resumes, a larger budget continues."""
+    from ..adapt import AdaptConfig
+    from ..adapt import main as adapt_main
+    from ..errors import DgclocError
+
+    if minutes is not None and steps is not None:
+        raise DgclocError("give --minutes or --steps, not both")
+    try:
+        low, high = (float(v) for v in outlier_rate.split(","))
+    except ValueError:
+        raise DgclocError(f"--outlier-rate must be low,high, got {outlier_rate!r}") from None
+    conf = AdaptConfig(
+        weights=weights, minutes=8.0 if minutes is None else minutes, steps=steps, lr=lr,
+        batch_size=batch_size, outlier_rate=(low, high), loss=loss, freeze=tuple(freeze or ()),
+        pairs_per_image=pairs_per_image, seed=seed, threads=threads)
+    record = adapt_main(images, sfm, output, conf, holdout or (), workdir, console=console)
+    console.print(f"adapted weights: {record.output} ({record.steps} steps, "
+                  f"{record.train_minutes:.2f} min, {record.samples} samples from "
+                  f"{record.images} db images); use them with --weights")
