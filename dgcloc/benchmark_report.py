@@ -9,7 +9,15 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from .benchmark import THRESHOLDS, QueryRecord, RunRecord, accepted, summarize, within
+from .benchmark import (
+    PRECISION_THRESHOLD,
+    THRESHOLDS,
+    QueryRecord,
+    RunRecord,
+    accepted,
+    summarize,
+    within,
+)
 from .io.atomic import atomic_path, write_text_atomic
 from .verification import VerifyConfig, default_for
 
@@ -78,6 +86,29 @@ def tables(records: Sequence[RunRecord]) -> str:
     return "\n".join(out)
 
 
+def solver_table(records: Sequence[RunRecord]) -> str:
+    """Markdown: per scene and matcher, the median camera-centre error of every estimated pose
+    with OpenCV and with pycolmap on the same matches, and their ratio."""
+    every = VerifyConfig(enabled=False)
+    medians = {(r.split, r.scene, r.matcher, r.solver):
+               summarize(r, every)["median_translation_rel"] for r in records}
+    out = ["| split | scene | matcher | opencv | pycolmap | opencv / pycolmap |",
+           "|---|---|---|---|---|---|"]
+    for split, scene, matcher in sorted({k[:3] for k in medians}):
+        opencv, colmap = (medians.get((split, scene, matcher, s)) for s in ("opencv", "pycolmap"))
+        if opencv is None or colmap is None:
+            continue
+        cells = ["∞" if not np.isfinite(x) else f"{100 * x:.2f} %" for x in (opencv, colmap)]
+        if not (np.isfinite(opencv) and np.isfinite(colmap)):
+            ratio = "–"
+        else:
+            ratio = f"{opencv / colmap:.2f}" if colmap > 0 else "–"
+            if min(opencv, colmap) > PRECISION_THRESHOLD[0]:
+                ratio += " (both medians wrong poses)"
+        out.append(f"| {split} | {scene} | {matcher} | {cells[0]} | {cells[1]} | {ratio} |")
+    return "\n".join(out)
+
+
 def plot(records: Sequence[RunRecord], path: Path) -> None:
     """Cumulative relative translation error of the evaluation queries, every pose and verified."""
     from matplotlib.figure import Figure
@@ -120,6 +151,9 @@ def write_report(records: Sequence[RunRecord], output: Path,
     output = Path(output)
     md = output / "benchmark.md"
     text = "# Localization benchmark\n\n" + tables(records)
+    if {r.solver for r in records} >= {"opencv", "pycolmap"}:
+        text += ("\n## OpenCV against pycolmap\n\nMedian camera-centre error of every estimated "
+                 "pose (% of depth), same matches.\n\n" + solver_table(records) + "\n")
     write_text_atomic(md, text)
     plot(records, output / "benchmark.png")
     summary = [{**summarize(r, rule_for(r.matcher, rule)), "output": label} for r in records
@@ -130,4 +164,4 @@ def write_report(records: Sequence[RunRecord], output: Path,
     return md
 
 
-__all__ = ["plot", "pooled", "tables", "within", "write_report"]
+__all__ = ["plot", "pooled", "solver_table", "tables", "within", "write_report"]

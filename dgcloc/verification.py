@@ -38,7 +38,7 @@ class VerifyConfig:
     """Acceptance thresholds; ``enabled=False`` accepts every estimated pose (hloc-style)."""
 
     enabled: bool = True
-    # The class defaults are DGC-GNN's rule (and any other matcher's): see DEFAULTS.
+    # The class defaults are the strict rule for a matcher without a tuned one (DEFAULTS).
     min_inliers: int = bounded(60, COUNT, "--min-inliers")
     min_inlier_ratio: float = bounded(0.0, UNIT_INTERVAL, "--min-inlier-ratio")
     min_coverage: float = bounded(0.2, UNIT_INTERVAL, "--min-coverage")
@@ -50,11 +50,13 @@ class VerifyConfig:
         check_fields(self)
 
 
-# Per matcher: the loosest grid rule with no wrong pose accepted on the validation scenes
-# (pipelines/localization_benchmark/tune_verification.py). SIFT accepted no wrong pose there at
-# all, so its rule is the grid's loosest: PnP's own four inliers.
+# Per matcher: the grid rule with the most recall and no wrong pose accepted on the validation
+# scenes (pipelines/localization_benchmark/tune_verification.py). With the LO-RANSAC refinement
+# of docs/localization_benchmark.md, DGC-GNN's wrong poses there all have < 60 inliers, so the
+# coverage and rival tests add nothing; SIFT accepted no wrong pose there at all, so its rule is
+# the grid's loosest: PnP's own four inliers.
 DEFAULTS: dict[str, VerifyConfig] = {
-    "dgcgnn": VerifyConfig(min_inliers=60, min_coverage=0.2, max_rival_ratio=0.5),
+    "dgcgnn": VerifyConfig(min_inliers=60, min_coverage=0.0, max_rival_ratio=1.0),
     "sift-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=1.0),
 }
 

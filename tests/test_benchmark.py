@@ -38,6 +38,23 @@ def test_summary_counts_recall_precision_and_refusals():
     assert refuse_all["accepted"] == 0 and np.isnan(refuse_all["precision"])
 
 
+def test_solver_table_compares_the_medians_of_the_same_scene():
+    from dgcloc.benchmark_report import solver_table
+
+    def run(solver, matcher, errors):
+        return RunRecord("s", "validation", matcher, solver, 2.0,
+                         [query(str(i), e, 1.0) for i, e in enumerate(errors)])
+
+    table = solver_table([run("opencv", "a", [0.002, 0.004, 0.1]),
+                          run("pycolmap", "a", [0.001, 0.002, 0.1]),
+                          run("opencv", "b", [0.5, 0.6, 0.7]),
+                          run("pycolmap", "b", [0.3, 0.2, 0.4]),
+                          run("opencv", "c", [0.01])])  # no pycolmap run: no row
+    rows = table.splitlines()[2:]
+    assert rows == ["| validation | s | a | 0.40 % | 0.20 % | 2.00 |",
+                    "| validation | s | b | 60.00 % | 30.00 % | 2.00 (both medians wrong poses) |"]
+
+
 def test_scene_lists_keep_validation_and_evaluation_apart():
     validation = {s.name for s in select_scenes(split="validation")}
     evaluation = {s.name for s in select_scenes(split="evaluation")}

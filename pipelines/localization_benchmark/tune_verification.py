@@ -6,9 +6,11 @@ For every rule on a grid (fewest inliers × least image coverage × largest riva
 it scores the runs of the
 validation scenes (the registry in dgcloc/benchmark.py says which; evaluation scenes are
 dropped before anything is computed): how many wrong poses are accepted and the recall at
-(1 % of depth, 2°), for each matcher × solver. Per matcher, the chosen rule is the loosest one
-that accepts no wrong pose with either solver, i.e. the one that keeps the most recall at
-precision 1.0 (dgcloc/verification.py DEFAULTS).
+(1 % of depth, 2°), for each matcher × solver. Per matcher, the chosen rule keeps the most
+recall while accepting no wrong pose with either solver (precision 1.0). Several rules often tie
+on that recall: then the current default (dgcloc/verification.py DEFAULTS) stays if it is one
+of them (a default changes only when the validation scenes prefer another rule), else the
+loosest of them is taken.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 
 from dgcloc.benchmark import SCENES, load_records, merge_folds, summarize
 from dgcloc.benchmark_report import pooled
-from dgcloc.verification import VerifyConfig
+from dgcloc.verification import VerifyConfig, default_for
 
 MIN_INLIERS = (4, 8, 12, 16, 20, 25, 30, 40, 50, 60, 80)
 MIN_COVERAGE = (0.0, 0.05, 0.1, 0.15, 0.2)
@@ -34,13 +36,14 @@ def main(records_path: Path) -> dict[str, VerifyConfig]:
     for matcher in sorted({r.matcher for r in runs}):
         groups = {solver: [r for r in runs if (r.matcher, r.solver) == (matcher, solver)]
                   for solver in sorted({r.solver for r in runs if r.matcher == matcher})}
-        best = None
+        current, best = default_for(matcher), None
         for inliers, cov, rival in itertools.product(MIN_INLIERS, MIN_COVERAGE, MAX_RIVAL_RATIO):
             rule = VerifyConfig(min_inliers=inliers, min_coverage=cov, max_rival_ratio=rival)
             scores = [pooled(g, rule) for g in groups.values()]
             wrong = sum(s["wrong_accepted"] for s in scores)
             recall = sum(s["recall@0.01,2"] for s in scores) / len(scores)
-            if wrong == 0 and (best is None or recall > best[0] + 1e-9):
+            if wrong == 0 and (best is None or recall > best[0] + 1e-9
+                               or (recall > best[0] - 1e-9 and rule == current)):
                 best = (recall, rule)
         every = [pooled(g, VerifyConfig(enabled=False)) for g in groups.values()]
         line = ", ".join(f"{solver}: recall@1%,2° {s['recall@0.01,2']:.3f}, wrong "
