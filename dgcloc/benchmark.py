@@ -34,16 +34,17 @@ from rich.console import Console
 from . import features as extract_stage
 from . import match as match_stage
 from . import matchers, scene_map
+from .adapt import AdaptConfig
 from .errors import DgclocError
 from .evaluation import pose_error
 from .geometry import Camera, Rigid3d, camera_center
 from .io.atomic import write_text_atomic
 from .io.features import features_provenance
 from .io.text import read_pairs, write_pairs, write_poses
-from .localize import PnPConfig, confs
-from .options import Bounds, check_number
+from .localize import localize_all
+from .options import POSITIVE, Bounds, check_number
 from .pairs import retrieval_pairs
-from .pipeline import localize_all
+from .pnp import PnPConfig, confs
 from .provenance import existing_fingerprint, fingerprint
 from .verification import Verification, VerifyConfig
 
@@ -225,7 +226,8 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     write_pairs(pairs_path, retrieval)
     records = []
     for name in matcher_names:
-        matcher = matchers.create(name, **(matcher_options or {}).get(name, {}))
+        # "dgcgnn+adapt5min": the dgcgnn matcher with that label's options (adapted weights)
+        matcher = matchers.create(name.split("+")[0], **(matcher_options or {}).get(name, {}))
         matches_path = out / f"matches-{name}.h5"
         lists = match_stage.topk_lists(read_pairs(pairs_path), prepared.queries, smap, topk)
         expected = match_stage.provenance(features_provenance(feature_path), smap, lists,
@@ -256,6 +258,22 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
                     r.num_matches, match_time + r.time_s))
             records.append(run)
     return records
+
+
+def adapted_matchers(prepared: PreparedScene, out: Path, minutes: Sequence[float],
+                     recipe: AdaptConfig, progress: bool = True) -> dict[str, dict]:
+    """DGC-GNN adapted to the fold's map (its db images only) for each budget, one run
+    continued from budget to budget: label → matcher options."""
+    from . import adapt
+
+    options = {}
+    for budget in sorted(minutes):
+        weights = out / f"adapted-{budget:g}min.pt"
+        adapt.main(prepared.images, prepared.db_model, weights,
+                   replace(recipe, minutes=budget, steps=None), workdir=out / "adapt",
+                   progress=progress)
+        options[f"dgcgnn+adapt{budget:g}min"] = {"weights": weights}
+    return options
 
 
 def merge_folds(records: Iterable[RunRecord]) -> list[RunRecord]:
@@ -333,14 +351,21 @@ def main(
     folds: int = QUERY_EVERY,
     progress: bool = True,
     console: Console | None = None,
+    adapt_minutes: Sequence[float] = (),
+    adapt_recipe: AdaptConfig | None = None,
 ) -> Path:
-    """Prepare and run the benchmark; write ``records.json``, the tables and the plots."""
+    """Prepare and run the benchmark; write ``records.json``, the tables and the plots.
+
+    ``adapt_minutes`` adds DGC-GNN adapted to each fold's map (``dgcloc adapt``) for each of
+    these budgets, as the matchers ``dgcgnn+adapt<N>min``."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
     from .benchmark_report import write_report
 
     console = console or Console()
     for solver in solvers:
         PnPConfig(solver=solver)  # refuse an unknown solver before any work
+    for budget in adapt_minutes:
+        check_number("--adapt-minutes", budget, POSITIVE)
     output = Path(output)
     records: list[RunRecord] = []
     for scene in select_scenes(scene_names, split):
@@ -352,7 +377,12 @@ def main(
             console.print(f"[bold]{scene.name}[/] ({scene.split}) fold {fold}: "
                           f"{n_q} {'query' if n_q == 1 else 'queries'}, {n_db} db images, "
                           f"depth {prepared.depth:.3g}")
-            records += run_scene(prepared, output / "runs" / scene.name / f"fold{fold}",
-                                 matcher_names, solvers, matcher_options, progress)
+            run_dir = output / "runs" / scene.name / f"fold{fold}"
+            options = dict(matcher_options or {})
+            if adapt_minutes:
+                options.update(adapted_matchers(prepared, run_dir, adapt_minutes,
+                                                adapt_recipe or AdaptConfig(), progress))
+            names = [*matcher_names, *(k for k in options if "+" in k)]
+            records += run_scene(prepared, run_dir, names, solvers, options, progress)
             save_records(output / "records.json", records)
     return write_report(merge_folds(records), output, console=console)

@@ -1,0 +1,253 @@
+"""``dgcloc adapt``: fine-tune DGC-GNN on a map's own database images (scene adaptation).
+
+A map is its own training data: its registered images, their poses and the SfM tracks give
+the supervision of the SfM training samples (docs/training_data.md) — a database image plays
+the query, a covisible database image the database, ground truth comes from the tracks. No
+query image is involved, and images held out of the map (``holdout``) are never used.
+
+The run starts from given weights (the shipped ones by default), trains within a budget of
+minutes or steps, checkpoints as it goes (rerunning the same command resumes), and writes
+weights that ``--weights`` loads, with a record (``<output>.json``, ``.md``, loss curve
+``.png``) of what it did.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from rich.console import Console
+
+from .errors import DgclocError
+from .io.atomic import write_text_atomic
+from .options import (
+    COUNT,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    UNIT_INTERVAL,
+    bounded,
+    check_fields,
+    check_number,
+)
+from .provenance import file_digest, fingerprint
+from .scene_map import model_digest
+
+MAX_PAIRS_PER_IMAGE = 10  # the pair selection keeps at most 10 covisible partners per image
+# Not part of a run's identity (the start weights enter by content): a larger budget continues
+# the same run where it stopped.
+NOT_IDENTITY = ("weights", "minutes", "steps", "checkpoint_every", "threads")
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """The adaptation recipe (docs/model_card.md, "Scene adaptation", says how it was chosen)."""
+
+    weights: Path | None = None  # start from these; None: the shipped weights
+    minutes: float | None = bounded(8.0, POSITIVE, "--minutes")
+    steps: int | None = bounded(None, COUNT, "--steps")  # given: the budget is in steps
+    lr: float = bounded(1e-4, POSITIVE, "--lr")
+    batch_size: int = bounded(8, COUNT, "--batch-size")
+    outlier_rate: tuple[float, float] = (0.5, 1.0)  # drawn per sample and epoch (spec §1.7)
+    loss: str = "balanced"  # OT loss, dgcloc.model.losses.OT_LOSSES
+    freeze: tuple[str, ...] = ()  # modules kept fixed, e.g. ("pos_encoder", "color_encoder")
+    pairs_per_image: int = bounded(3, COUNT, "--pairs-per-image")
+    seed: int = bounded(0, NON_NEGATIVE_INT, "--seed")
+    checkpoint_every: int = bounded(5, COUNT, "--checkpoint-every")
+    # CPU threads (None: torch's default). One thread makes a run bit-reproducible, a resumed
+    # one included; with more, parallel reductions agree to float rounding only.
+    threads: int | None = bounded(None, COUNT, "--threads")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        low, high = self.outlier_rate
+        for value in (low, high):
+            check_number("--outlier-rate", value, UNIT_INTERVAL)
+        if low > high:
+            raise DgclocError(f"--outlier-rate must be low,high with low ≤ high, got "
+                              f"{low},{high}")
+        if self.pairs_per_image > MAX_PAIRS_PER_IMAGE:
+            raise DgclocError(f"--pairs-per-image must be at most {MAX_PAIRS_PER_IMAGE}, got "
+                              f"{self.pairs_per_image}")
+
+    def start_weights(self) -> Path:
+        from . import DEFAULT_WEIGHTS
+
+        path = Path(self.weights) if self.weights is not None else DEFAULT_WEIGHTS
+        if not path.is_file():
+            raise DgclocError("weights to adapt not found", path)
+        return path
+
+
+@dataclass
+class AdaptRecord:
+    """What one adaptation did (``<output>.json``)."""
+
+    run: str  # the run's identity (:func:`run_id`): map, images, hold-outs, start, recipe
+    budget: dict  # the minutes or steps it was asked for
+    output: str
+    start_weights: str
+    start_sha256: str
+    model: str  # the COLMAP model's content digest
+    holdout: list[str]
+    images: int  # database images the samples come from
+    samples: int
+    batch_size: int  # the recipe's, or every sample when the map has fewer
+    steps: int
+    train_minutes: float
+    final_loss: float | None
+    config: dict
+
+
+def build_samples(images: Path, sfm: Path, cache: Path, conf: AdaptConfig,
+                  holdout: Sequence[str] = (), progress: bool = True) -> tuple[Path, int]:
+    """The db-db samples of the map (cached in ``cache``, resumable); returns the cache and the
+    number of database images they come from."""
+    from .training.cache import build_cache
+    from .training.sfm_samples import SfmSampleConfig, SfmScene, SfmSource
+
+    scene = SfmScene.from_colmap(sfm, images, exclude=holdout)
+    source = SfmSource([scene], SfmSampleConfig(
+        min_partners=1, db_per_query=conf.pairs_per_image, pair_seed=conf.seed))
+    if len(source) == 0:
+        raise DgclocError(f"no two of the map's {len(scene.views)} database images share "
+                          "enough points (35 % of one's points) to make a training sample",
+                          sfm)
+    return build_cache(source, cache, seed=conf.seed, progress=progress), len(scene.views)
+
+
+def run_id(images: Path, sfm: Path, conf: AdaptConfig, holdout: Sequence[str] = ()) -> str:
+    """What an adaptation run is: its map, images, hold-outs, start weights and recipe (not
+    its budget, so a larger budget continues the run)."""
+    return fingerprint(model=model_digest(sfm), images=Path(images).resolve().as_posix(),
+                       holdout=sorted(holdout), start=file_digest(conf.start_weights()),
+                       recipe={k: v for k, v in asdict(conf).items() if k not in NOT_IDENTITY})
+
+
+def budget_of(conf: AdaptConfig) -> dict:
+    return {"steps": conf.steps} if conf.steps is not None else {"minutes": conf.minutes}
+
+
+def finished(output: Path, run: str, conf: AdaptConfig) -> AdaptRecord | None:
+    """The record of ``output`` if it is this run at this budget (then nothing is redone)."""
+    record = Path(output).with_suffix(".json")
+    if not (Path(output).is_file() and record.is_file()):
+        return None
+    try:
+        data = json.loads(record.read_text())
+        data.pop("losses", None)
+        done = AdaptRecord(**data)
+    except (ValueError, TypeError):
+        return None
+    return done if (done.run, done.budget) == (run, budget_of(conf)) else None
+
+
+def main(
+    images: Path,
+    sfm: Path,
+    output: Path,
+    conf: AdaptConfig = AdaptConfig(),
+    holdout: Sequence[str] = (),
+    workdir: Path | None = None,
+    progress: bool = True,
+    console: Console | None = None,
+) -> AdaptRecord:
+    """Adapt the matcher to the map of ``sfm`` (images in ``images``) and write ``output``.
+
+    Samples and checkpoints live in ``workdir`` (default ``<output>_adapt/``), one run per
+    inputs and recipe: a rerun resumes from its last checkpoint, and a larger budget (more
+    minutes or steps) continues it; another recipe or map starts its own run. An output that
+    is already this run at this budget is kept as it is.
+    """
+    import torch
+
+    from .model import save_matcher
+    from .training.cache_format import SampleCache
+    from .training.trainer import TrainConfig, Trainer
+
+    console = console or Console()
+    output = Path(output)
+    workdir = Path(workdir) if workdir is not None else output.with_name(f"{output.stem}_adapt")
+    start = conf.start_weights()
+    holdout = sorted(holdout)
+    stamp = run_id(images, sfm, conf, holdout)
+    done = finished(output, stamp, conf)
+    if done is not None:
+        console.print(f"{output} is already this adaptation ({done.steps} steps): kept")
+        return done
+    run_dir = workdir / f"run-{stamp[:12]}"
+    cache, n_images = build_samples(images, sfm, workdir / f"samples-{stamp[:12]}.h5", conf,
+                                    holdout, progress)
+    n_samples = len(SampleCache(cache))
+    train = TrainConfig(
+        output=str(run_dir), train_caches=[str(cache)], init_weights=str(start),
+        freeze=list(conf.freeze), loss=conf.loss, lr=conf.lr,
+        batch_size=min(conf.batch_size, n_samples),  # a small map: every sample each step
+        epochs=1_000_000, max_steps=conf.steps, max_minutes=conf.minutes if conf.steps is None
+        else None, seed=conf.seed, outlier_rate=conf.outlier_rate,
+        checkpoint_every=conf.checkpoint_every, num_threads=conf.threads)
+    threads = torch.get_num_threads()
+    try:
+        trainer = Trainer(train, console)  # sets the thread count asked for
+        last = run_dir / "last.ckpt"
+        if last.exists():
+            _check_not_past(last, trainer, conf)
+            console.print(f"resuming from step {trainer.step} ({last})")
+        summary = trainer.fit(progress)
+    finally:
+        torch.set_num_threads(threads)  # a library call leaves the process as it found it
+    output.parent.mkdir(parents=True, exist_ok=True)
+    save_matcher(trainer.model.eval(), output)
+    record = AdaptRecord(
+        run=stamp, budget=budget_of(conf), output=str(output), start_weights=str(start),
+        start_sha256=file_digest(start),
+        model=model_digest(sfm), holdout=holdout, images=n_images,
+        samples=n_samples, batch_size=train.batch_size, steps=trainer.step,
+        train_minutes=round(trainer.train_seconds / 60.0, 3),
+        final_loss=summary["last_train_loss"],
+        config=json.loads(json.dumps({**asdict(conf), "weights": str(start)}, default=str)))
+    write_record(record, trainer.history, output, run_dir)
+    return record
+
+
+def _check_not_past(last: Path, trainer, conf: AdaptConfig) -> None:
+    """Resume ``trainer`` from ``last``, refusing a run that already went past this budget
+    (its weights would be labelled with less training than they had)."""
+    from .training.trainer import load_checkpoint
+
+    asked = load_checkpoint(last)["config"]
+    trainer.resume(last)
+    if conf.steps is not None:
+        past = trainer.step > conf.steps
+        spent = f"{trainer.step} steps, more than --steps {conf.steps}"
+    else:
+        minutes = trainer.train_seconds / 60.0
+        past = minutes >= conf.minutes and (asked.get("max_minutes") or 0) > conf.minutes
+        spent = f"{minutes:.2f} min, more than --minutes {conf.minutes:g}"
+    if past:
+        raise DgclocError(f"this adaptation already trained {spent}: give at least that "
+                          "much, or remove the folder to start over", last.parent)
+
+
+def write_record(record: AdaptRecord, history: list[dict], output: Path, run_dir: Path) -> None:
+    """``<output>.json`` (the record and the per-step losses), ``.md`` and the loss curve."""
+    write_text_atomic(output.with_suffix(".json"), json.dumps(
+        {**asdict(record), "losses": [h["loss"] for h in history]}, indent=1, default=str))
+    curve = run_dir / "curves.png"
+    if curve.exists():
+        shutil.copyfile(curve, output.with_suffix(".png"))
+    rows = [("start weights", f"`{record.start_weights}`"), ("database images", record.images),
+            ("samples", record.samples), ("steps", record.steps),
+            ("training time", f"{record.train_minutes:.2f} min"),
+            ("last loss", "–" if record.final_loss is None else f"{record.final_loss:.4f}"),
+            ("held out", ", ".join(record.holdout) or "none")]
+    rows += [(k, f"`{v}`") for k, v in record.config.items() if k != "weights"]
+    table = "\n".join(f"| {k} | {v} |" for k, v in rows)
+    write_text_atomic(output.with_suffix(".md"), (
+        f"# Scene adaptation: {output.name}\n\n| | |\n|---|---|\n{table}\n\n"
+        f"![training loss]({output.with_suffix('.png').name})\n"))
+
+
+__all__ = ["AdaptConfig", "AdaptRecord", "build_samples", "main"]

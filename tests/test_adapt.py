@@ -1,0 +1,97 @@
+"""Scene adaptation (`dgcloc adapt`) on the shared Maupertuis model: samples come from the map's
+database images only, the budget holds, a resumed run equals an uninterrupted one, and the
+output loads as weights."""
+
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+from conftest import shared_path
+
+from dgcloc import adapt, matchers
+from dgcloc.errors import DgclocError
+from dgcloc.model import load_matcher
+from dgcloc.provenance import file_digest
+from dgcloc.training.cache_format import read_samples
+
+RECIPE = adapt.AdaptConfig(batch_size=2, pairs_per_image=1, checkpoint_every=1, threads=1)
+
+
+@pytest.fixture(scope="module")
+def maupertuis():
+    root = shared_path("data", "real", "maupertuis_colmap_kapture")
+    return root / "images", root / "reconstruction"
+
+
+def test_samples_never_use_held_out_images(maupertuis, tmp_path):
+    images, sfm = maupertuis
+    cache, n_images = adapt.build_samples(images, sfm, tmp_path / "s.h5", RECIPE,
+                                          holdout=["01.jpg"], progress=False)
+    names = [s.name for s in read_samples(cache)]
+    assert n_images == 3 and names
+    assert not any("01.jpg" in name for name in names)
+    with pytest.raises(DgclocError, match="not registered"):
+        adapt.build_samples(images, sfm, tmp_path / "t.h5", RECIPE, holdout=["nope.jpg"],
+                            progress=False)
+
+
+def test_budget_resume_and_loading(maupertuis, tmp_path):
+    images, sfm = maupertuis
+    # A budget of 60 ms: the first step already spends it, so training stops there.
+    timed = adapt.main(images, sfm, tmp_path / "timed.pt", adapt.AdaptConfig(
+        batch_size=2, pairs_per_image=1, minutes=0.001), progress=False)
+    assert timed.steps == 1
+    # Two steps, then the same run continued to three, against three steps in one go.
+    first = adapt.main(images, sfm, tmp_path / "a.pt", replace_steps(2), progress=False)
+    assert first.steps == 2
+    resumed = adapt.main(images, sfm, tmp_path / "a.pt", replace_steps(3), progress=False)
+    straight = adapt.main(images, sfm, tmp_path / "b.pt", replace_steps(3), progress=False)
+    assert resumed.steps == straight.steps == 3
+    a, b = load_matcher(tmp_path / "a.pt"), load_matcher(tmp_path / "b.pt")
+    start = load_matcher(adapt.AdaptConfig().start_weights())
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(pa, pb), name
+    assert any(not torch.equal(pa, p0) for pa, p0 in
+               zip(a.state_dict().values(), start.state_dict().values(), strict=True))
+    record = json.loads((tmp_path / "a.json").read_text())
+    assert record["steps"] == 3 and len(record["losses"]) == 3 and record["holdout"] == []
+    assert (tmp_path / "a.md").exists() and (tmp_path / "a.png").exists()
+    again = adapt.main(images, sfm, tmp_path / "a.pt", replace_steps(3), progress=False)
+    assert again == resumed  # this run at this budget: kept, not redone
+    with pytest.raises(DgclocError, match="already trained 3 steps"):
+        adapt.main(images, sfm, tmp_path / "a.pt", replace_steps(2), progress=False)
+    matcher = matchers.create("dgcgnn", weights=tmp_path / "a.pt")
+    assert matcher.describe()["weights_sha256"] == file_digest(tmp_path / "a.pt")
+
+
+def replace_steps(steps):
+    return replace(RECIPE, steps=steps)
+
+
+def test_recipe_ranges():
+    with pytest.raises(DgclocError, match="--outlier-rate"):
+        adapt.AdaptConfig(outlier_rate=(0.9, 0.5))
+    with pytest.raises(DgclocError, match="--pairs-per-image"):
+        adapt.AdaptConfig(pairs_per_image=11)
+    with pytest.raises(DgclocError, match="--minutes"):
+        adapt.AdaptConfig(minutes=0)
+
+
+def test_whole_run_adapts_before_matching(maupertuis, tmp_path):
+    """`localize --adapt-minutes`: the weights are adapted to the map without the held-out
+    query, cached in the work directory, and the matches are made with them."""
+    from dgcloc.pipeline import RunConfig, run
+    from dgcloc.provenance import read_h5_file
+
+    images, sfm = maupertuis
+    conf = RunConfig(matcher="dgcgnn", adapt_minutes=0.001, topk=3)
+    out = run(tmp_path, images, sfm, holdout=["02.jpg"], conf=conf, progress=False)
+    adapted = sorted(tmp_path.glob("adapted-*-0.001min.pt"))
+    assert len(adapted) == 1 and "adapt" in out.timings
+    record = json.loads(adapted[0].with_suffix(".json").read_text())
+    assert record["holdout"] == ["02.jpg"] and record["images"] == 3
+    matches = read_h5_file(tmp_path / "matches-dgcgnn.h5", "match")
+    assert matches.settings["matcher"]["weights_sha256"] == file_digest(adapted[0])
+    with pytest.raises(DgclocError, match="--adapt-minutes adapts DGC-GNN"):
+        RunConfig(matcher="sift-nn", adapt_minutes=1.0)
