@@ -62,8 +62,9 @@ DEFAULTS: dict[str, VerifyConfig] = {
 
 
 def default_for(matcher: str) -> VerifyConfig:
-    """The verification rule of a matcher (the strict DGC-GNN rule for one not tuned)."""
-    return DEFAULTS.get(matcher, VerifyConfig())
+    """The verification rule of a matcher (the strict class default for one not tuned). A
+    benchmark variant such as ``dgcgnn+adapt5min`` (adapted weights) has its matcher's rule."""
+    return DEFAULTS.get(matcher.split("+")[0], VerifyConfig())
 
 
 @dataclass(frozen=True)

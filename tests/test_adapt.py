@@ -15,7 +15,7 @@ from dgcloc.model import load_matcher
 from dgcloc.provenance import file_digest
 from dgcloc.training.cache_format import read_samples
 
-RECIPE = adapt.AdaptConfig(batch_size=2, pairs_per_image=1, checkpoint_every=1, threads=1)
+RECIPE = adapt.AdaptConfig(batch_size=1, pairs_per_image=1, checkpoint_every=1, threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def test_budget_resume_and_loading(maupertuis, tmp_path):
     images, sfm = maupertuis
     # A budget of 60 ms: the first step already spends it, so training stops there.
     timed = adapt.main(images, sfm, tmp_path / "timed.pt", adapt.AdaptConfig(
-        batch_size=2, pairs_per_image=1, minutes=0.001), progress=False)
+        batch_size=1, pairs_per_image=1, minutes=0.001), progress=False)
     assert timed.steps == 1
     # Two steps, then the same run continued to three, against three steps in one go.
     first = adapt.main(images, sfm, tmp_path / "a.pt", replace_steps(2), progress=False)

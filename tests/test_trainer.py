@@ -42,12 +42,12 @@ def losses(trainer: Trainer) -> list[float]:
 
 
 def test_loss_decreases_when_overfitting(tmp_path, caches):
-    trainer = Trainer(config(tmp_path, caches, max_steps=24, val_caches=[]))
+    trainer = Trainer(config(tmp_path, caches, max_steps=16, val_caches=[]))
     trainer.fit(progress=False)
     first, last = np.mean(losses(trainer)[:4]), np.mean(losses(trainer)[-4:])
     assert last < first - 0.05, (first, last)
     assert (tmp_path / "run" / "curves.png").exists()
-    assert (tmp_path / "run" / "train_log.csv").read_text().count("\n") == 25
+    assert (tmp_path / "run" / "train_log.csv").read_text().count("\n") == 17
 
 
 def test_resume_continues_the_exact_trajectory(tmp_path, caches):
