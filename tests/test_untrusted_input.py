@@ -420,17 +420,23 @@ def test_stage_mode_names_outputs_after_the_matcher(run, tmp_path):
 
 @pytest.mark.slow
 def test_ctrl_c_prints_one_line(tmp_path):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dgcloc.cli", "bench", "--runs", "100000", "--sizes", "256",
-         "--output", str(tmp_path / "bench.json")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(10)
+    """Ctrl-C in the middle of a stage (its temporary output exists): one line, exit 130, and
+    no output file (writes are atomic)."""
+    from dgcloc.demo import DEMO_IMAGES as images
+
+    output = tmp_path / "features.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "dgcloc.cli", "extract", "--images",
+                             str(images), "--output", str(output)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".features.h5.*.tmp")) and time.monotonic() < deadline:
+        time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130
     lines = message_lines(subprocess.CompletedProcess([], 130, "", err))
     assert len(lines) == 1 and lines[0].startswith("interrupted"), err
-    assert not (tmp_path / "bench.json").exists()
+    assert not output.exists()
 
 
 @pytest.mark.slow
