@@ -35,6 +35,11 @@ from .options import (
 from .provenance import file_digest, fingerprint
 from .scene_map import model_digest
 
+
+class NoSamplesError(DgclocError):
+    """The map has too few points per image to make a single training sample."""
+
+
 MAX_PAIRS_PER_IMAGE = 10  # the pair selection keeps at most 10 covisible partners per image
 # Not part of a run's identity (the start weights enter by content): a larger budget continues
 # the same run where it stopped.
@@ -181,6 +186,9 @@ def main(
     cache, n_images = build_samples(images, sfm, workdir / f"samples-{stamp[:12]}.h5", conf,
                                     holdout, progress)
     n_samples = len(SampleCache(cache))
+    if n_samples == 0:
+        raise NoSamplesError("the map gives no training sample: its database images tie too "
+                             "few 3D points to their keypoints", sfm)
     train = TrainConfig(
         output=str(run_dir), train_caches=[str(cache)], init_weights=str(start),
         freeze=list(conf.freeze), loss=conf.loss, lr=conf.lr,

@@ -42,6 +42,7 @@ from .io.atomic import write_text_atomic
 from .io.features import features_provenance
 from .io.text import read_pairs, write_pairs, write_poses
 from .localize import localize_all
+from .log import logger
 from .options import POSITIVE, Bounds, check_number
 from .pairs import retrieval_pairs
 from .pnp import PnPConfig, confs
@@ -269,9 +270,16 @@ def adapted_matchers(prepared: PreparedScene, out: Path, minutes: Sequence[float
     options = {}
     for budget in sorted(minutes):
         weights = out / f"adapted-{budget:g}min.pt"
-        adapt.main(prepared.images, prepared.db_model, weights,
-                   replace(recipe, minutes=budget, steps=None), workdir=out / "adapt",
-                   progress=progress)
+        try:
+            adapt.main(prepared.images, prepared.db_model, weights,
+                       replace(recipe, minutes=budget, steps=None), workdir=out / "adapt",
+                       progress=progress)
+        except adapt.NoSamplesError as err:
+            # Nothing to adapt on (e.g. stairs' maps of ~20 points): the adapted run is the
+            # start weights, so every scene keeps its queries in the comparison.
+            logger.warning(f"{prepared.scene.name} fold {prepared.fold}: {err}; the adapted "
+                           "run uses the start weights")
+            weights = recipe.start_weights()
         options[f"dgcgnn+adapt{budget:g}min"] = {"weights": weights}
     return options
 

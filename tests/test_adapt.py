@@ -95,3 +95,10 @@ def test_whole_run_adapts_before_matching(maupertuis, tmp_path):
     assert matches.settings["matcher"]["weights_sha256"] == file_digest(adapted[0])
     with pytest.raises(DgclocError, match="--adapt-minutes adapts DGC-GNN"):
         RunConfig(matcher="sift-nn", adapt_minutes=1.0)
+
+
+def test_a_map_without_samples_is_refused_in_one_line(maupertuis, tmp_path, monkeypatch):
+    images, sfm = maupertuis
+    monkeypatch.setattr("dgcloc.training.cache_format.SampleCache.__len__", lambda self: 0)
+    with pytest.raises(adapt.NoSamplesError, match="no training sample"):
+        adapt.main(images, sfm, tmp_path / "w.pt", replace_steps(1), progress=False)
