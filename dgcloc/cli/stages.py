@@ -13,6 +13,7 @@ import typer
 from .. import layout
 from ..errors import DgclocError
 from ..model.config import MATCH_THRESHOLD
+from ..verification import DEFAULTS as VERIFY_DEFAULTS
 from .common import (
     Bf16,
     MatchThreshold,
@@ -209,6 +210,13 @@ def match(
     console.print(f"matches: {path}")
 
 
+
+def _rule_defaults(field: str) -> str:
+    """``60 for dgcgnn, 4 for sift-nn``: a verification field's per-matcher defaults, read
+    from verification.DEFAULTS so the help cannot drift from the rule."""
+    return ", ".join(f"{getattr(rule, field):g} for {name}"
+                     for name, rule in VERIFY_DEFAULTS.items())
+
 def localize(
     workdir: Annotated[
         Path | None,
@@ -293,18 +301,18 @@ def localize(
     ] = True,
     min_inliers: Annotated[
         int | None,
-        typer.Option(help="Verification: fewest PnP inliers (default: 60 for dgcgnn, 4 for "
-                          "sift-nn).")
+        typer.Option(help="Verification: fewest PnP inliers "
+                          f"(default: {_rule_defaults('min_inliers')}).")
     ] = None,
     min_coverage: Annotated[
         float | None,
         typer.Option(help="Verification: least fraction of an 8x8 image grid holding an "
-                          "inlier (default: 0.2 for dgcgnn, 0 for sift-nn)."),
+                          f"inlier (default: {_rule_defaults('min_coverage')})."),
     ] = None,
     max_rival_ratio: Annotated[
         float | None,
         typer.Option(help="Verification: largest inlier ratio of the best other pose to this "
-                          "one (default: 0.5 for dgcgnn, 1 for sift-nn)."),
+                          f"one (default: {_rule_defaults('max_rival_ratio')})."),
     ] = None,
     units: Annotated[str, typer.Option(help="Units of the scene, for reports.")] = "scene units",
     adapt_minutes: Annotated[
