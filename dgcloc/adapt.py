@@ -207,7 +207,8 @@ def main(
     finally:
         torch.set_num_threads(threads)  # a library call leaves the process as it found it
     output.parent.mkdir(parents=True, exist_ok=True)
-    save_matcher(trainer.model.eval(), output)
+    save_matcher(trainer.model.eval(), output,
+                 adaptation={"map": model_digest(sfm), "run": stamp, "steps": trainer.step})
     record = AdaptRecord(
         run=stamp, budget=budget_of(conf), output=str(output), start_weights=str(start),
         start_sha256=file_digest(start),

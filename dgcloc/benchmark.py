@@ -261,26 +261,45 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     return records
 
 
-def adapted_matchers(prepared: PreparedScene, out: Path, minutes: Sequence[float],
+def adapt_budgets(minutes: Sequence[float] = (), steps: Sequence[int] = ()) -> list[dict]:
+    """The adaptation budgets asked for, smallest first within each kind: ``{"minutes": m}`` or
+    ``{"steps": n}`` (steps do not depend on how busy the machine is; minutes are what a user
+    sets)."""
+    for budget in minutes:
+        check_number("--adapt-minutes", budget, POSITIVE)
+    for budget in steps:
+        check_number("--adapt-steps", budget, Bounds(low=1, integer=True))
+    return [{"minutes": m} for m in sorted(minutes)] + [{"steps": n} for n in sorted(steps)]
+
+
+def adapted_label(budget: dict) -> str:
+    """The matcher label of DGC-GNN adapted with ``budget`` (dgcgnn+adapt5min, …30steps)."""
+    if "minutes" in budget:
+        return f"dgcgnn+adapt{budget['minutes']:g}min"
+    return f"dgcgnn+adapt{budget['steps']}steps"
+
+
+def adapted_matchers(prepared: PreparedScene, out: Path, budgets: Sequence[dict],
                      recipe: AdaptConfig, progress: bool = True) -> dict[str, dict]:
     """DGC-GNN adapted to the fold's map (its db images only) for each budget, one run
     continued from budget to budget: label → matcher options."""
     from . import adapt
 
     options = {}
-    for budget in sorted(minutes):
-        weights = out / f"adapted-{budget:g}min.pt"
+    for budget in budgets:
+        label = adapted_label(budget)
+        weights = out / f"adapted-{label.split('+adapt')[1]}.pt"
         try:
             adapt.main(prepared.images, prepared.db_model, weights,
-                       replace(recipe, minutes=budget, steps=None), workdir=out / "adapt",
-                       progress=progress)
+                       replace(recipe, minutes=budget.get("minutes"), steps=budget.get("steps")),
+                       workdir=out / "adapt", progress=progress)
         except adapt.NoSamplesError as err:
             # Nothing to adapt on (e.g. stairs' maps of ~20 points): the adapted run is the
             # start weights, so every scene keeps its queries in the comparison.
             logger.warning(f"{prepared.scene.name} fold {prepared.fold}: {err}; the adapted "
                            "run uses the start weights")
             weights = recipe.start_weights()
-        options[f"dgcgnn+adapt{budget:g}min"] = {"weights": weights}
+        options[label] = {"weights": weights}
     return options
 
 
@@ -361,24 +380,28 @@ def main(
     console: Console | None = None,
     adapt_minutes: Sequence[float] = (),
     adapt_recipe: AdaptConfig | None = None,
+    adapt_steps: Sequence[int] = (),
+    scene_cache: Path | None = None,
 ) -> Path:
     """Prepare and run the benchmark; write ``records.json``, the tables and the plots.
 
     ``adapt_minutes`` adds DGC-GNN adapted to each fold's map (``dgcloc adapt``) for each of
-    these budgets, as the matchers ``dgcgnn+adapt<N>min``."""
+    these budgets, as the matchers ``dgcgnn+adapt<N>min`` (``adapt_steps``: budgets in steps,
+    ``dgcgnn+adapt<N>steps``). The prepared scenes (reference SfM, fold maps) live in
+    ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
     from .benchmark_report import write_report
 
     console = console or Console()
     for solver in solvers:
         PnPConfig(solver=solver)  # refuse an unknown solver before any work
-    for budget in adapt_minutes:
-        check_number("--adapt-minutes", budget, POSITIVE)
+    budgets = adapt_budgets(adapt_minutes, adapt_steps)
     output = Path(output)
+    scene_cache = Path(scene_cache) if scene_cache is not None else output / "scenes"
     records: list[RunRecord] = []
     for scene in select_scenes(scene_names, split):
         for fold in range(folds):
-            prepared = prepare(scene, shared, output / "scenes" / scene.name, fold, progress)
+            prepared = prepare(scene, shared, scene_cache / scene.name, fold, progress)
             if prepared is None:
                 continue
             n_q, n_db = len(prepared.queries), len(prepared.db_names)
@@ -387,8 +410,8 @@ def main(
                           f"depth {prepared.depth:.3g}")
             run_dir = output / "runs" / scene.name / f"fold{fold}"
             options = dict(matcher_options or {})
-            if adapt_minutes:
-                options.update(adapted_matchers(prepared, run_dir, adapt_minutes,
+            if budgets:
+                options.update(adapted_matchers(prepared, run_dir, budgets,
                                                 adapt_recipe or AdaptConfig(), progress))
             names = [*matcher_names, *(k for k in options if "+" in k)]
             records += run_scene(prepared, run_dir, names, solvers, options, progress)

@@ -103,7 +103,8 @@ def localize_all(
     """
     features_prov, smap = load_inputs(feature_path, map_path)
     matches_prov = read_h5_file(matches_path, "match")
-    verify = verify or default_for(matches_prov.settings.get("matcher", {}).get("name", ""))
+    matcher = matches_prov.settings.get("matcher", {})
+    verify = verify or default_for(matcher.get("name", ""), "adapted_to_map" in matcher)
     require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
     where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
     require_input(matches_prov, matches_path, "map", smap.provenance, where)

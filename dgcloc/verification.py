@@ -58,13 +58,24 @@ class VerifyConfig:
 DEFAULTS: dict[str, VerifyConfig] = {
     "dgcgnn": VerifyConfig(min_inliers=60, min_coverage=0.0, max_rival_ratio=1.0),
     "sift-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=1.0),
+    "dgcgnn+adapt": VerifyConfig(),
 }
 
 
-def default_for(matcher: str) -> VerifyConfig:
-    """The verification rule of a matcher (the strict class default for one not tuned). A
-    benchmark variant such as ``dgcgnn+adapt5min`` (adapted weights) has its matcher's rule."""
-    return DEFAULTS.get(matcher.split("+")[0], VerifyConfig())
+ADAPTED = "+adapt"  # benchmark labels of scene-adapted weights: dgcgnn+adapt5min, …
+
+
+def rule_family(matcher: str, adapted: bool = False) -> str:
+    """The key of :data:`DEFAULTS` a matcher's poses verify with: ``dgcgnn+adapt`` for weights
+    adapted to the map (``adapted``, or a benchmark label such as ``dgcgnn+adapt5min``), whose
+    wrong poses carry more inliers than the shipped weights' (docs/model_card.md)."""
+    base = matcher.split("+")[0]
+    return base + ADAPTED if adapted or ADAPTED in matcher else base
+
+
+def default_for(matcher: str, adapted: bool = False) -> VerifyConfig:
+    """The verification rule of a matcher (the strict class default for one not tuned)."""
+    return DEFAULTS.get(rule_family(matcher, adapted), VerifyConfig())
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ database images only, the budget holds, a resumed run equals an uninterrupted on
 output loads as weights."""
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import pytest
 import torch
@@ -11,9 +11,11 @@ from conftest import shared_path
 
 from dgcloc import adapt, matchers
 from dgcloc.errors import DgclocError
-from dgcloc.model import load_matcher
+from dgcloc.model import load_matcher, read_adaptation
 from dgcloc.provenance import file_digest
+from dgcloc.scene_map import model_digest
 from dgcloc.training.cache_format import read_samples
+from dgcloc.verification import DEFAULTS
 
 RECIPE = adapt.AdaptConfig(batch_size=1, pairs_per_image=1, checkpoint_every=1, threads=1)
 
@@ -63,6 +65,18 @@ def test_budget_resume_and_loading(maupertuis, tmp_path):
         adapt.main(images, sfm, tmp_path / "a.pt", replace_steps(2), progress=False)
     matcher = matchers.create("dgcgnn", weights=tmp_path / "a.pt")
     assert matcher.describe()["weights_sha256"] == file_digest(tmp_path / "a.pt")
+    # The weights say which map they were adapted to; the matches then verify with the
+    # adapted weights' rule, and the shipped weights' fingerprints are unchanged.
+    mark = read_adaptation(tmp_path / "a.pt")
+    assert mark["map"] == model_digest(sfm) and mark["steps"] == 3
+    assert matcher.describe()["adapted_to_map"] == model_digest(sfm)
+    assert read_adaptation(adapt.AdaptConfig().start_weights()) is None
+    assert "adapted_to_map" not in matchers.create("dgcgnn").describe()
+    from dgcloc.cli.stages import _adapted  # the CLI's choice of verification rule
+
+    assert _adapted(tmp_path / "a.pt", None, None)
+    assert not _adapted(adapt.AdaptConfig().start_weights(), None, None)
+    assert _adapted(None, None, adapt_minutes=2.0)
 
 
 def replace_steps(steps):
@@ -93,6 +107,7 @@ def test_whole_run_adapts_before_matching(maupertuis, tmp_path):
     assert record["holdout"] == ["02.jpg"] and record["images"] == 3
     matches = read_h5_file(tmp_path / "matches-dgcgnn.h5", "match")
     assert matches.settings["matcher"]["weights_sha256"] == file_digest(adapted[0])
+    assert json.loads(out.log.read_text())["verify"] == asdict(DEFAULTS["dgcgnn+adapt"])
     with pytest.raises(DgclocError, match="--adapt-minutes adapts DGC-GNN"):
         RunConfig(matcher="sift-nn", adapt_minutes=1.0)
 

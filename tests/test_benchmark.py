@@ -90,3 +90,14 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
     assert best.verification["num_inliers"] > 20
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert {s["output"] for s in summary} == {"verified (default)", "every pose"}
+
+
+def test_adaptation_budgets_and_labels():
+    budgets = benchmark.adapt_budgets(minutes=[10, 2], steps=[30])
+    assert budgets == [{"minutes": 2}, {"minutes": 10}, {"steps": 30}]
+    assert [benchmark.adapted_label(b) for b in budgets] == [
+        "dgcgnn+adapt2min", "dgcgnn+adapt10min", "dgcgnn+adapt30steps"]
+    with pytest.raises(DgclocError, match="--adapt-steps"):
+        benchmark.adapt_budgets(steps=[0])
+    with pytest.raises(DgclocError, match="--adapt-minutes"):
+        benchmark.adapt_budgets(minutes=[-1])

@@ -6,7 +6,14 @@ from builders import toy_map
 
 from dgcloc.geometry import Camera, Rigid3d, rotation_angle_deg
 from dgcloc.pnp import PnPConfig, confs, estimate_pose
-from dgcloc.verification import VerifyConfig, coverage, support_images, verify
+from dgcloc.verification import (
+    DEFAULTS,
+    VerifyConfig,
+    coverage,
+    default_for,
+    support_images,
+    verify,
+)
 
 CAMERA = Camera("SIMPLE_PINHOLE", 1000, 800, (800.0, 500.0, 400.0))
 
@@ -110,3 +117,14 @@ def test_the_papers_protocol_runs_one_lm():
     assert not conf.local_optimization
     assert (conf.method, conf.max_error_normalized, conf.iterations, conf.confidence) == (
         "ap3p", 0.001, 1000, 0.99)
+
+
+def test_adapted_weights_have_their_own_rule():
+    """Weights adapted to the map (a benchmark label, or the flag from the weights file) verify
+    with the adapted rule; a matcher without a tuned rule gets the strict class default."""
+    adapted = DEFAULTS["dgcgnn+adapt"]
+    assert default_for("dgcgnn+adapt5min") == default_for("dgcgnn", adapted=True) == adapted
+    assert default_for("dgcgnn+adapt30steps") == adapted
+    assert default_for("dgcgnn") == DEFAULTS["dgcgnn"]
+    assert default_for("sift-nn", adapted=True) == VerifyConfig()
+    assert default_for("unknown") == VerifyConfig()

@@ -112,6 +112,11 @@ def localization(
                           "many minutes, as the matcher dgcgnn+adapt<N>min. Repeatable; one "
                           "run per fold, continued from budget to budget."),
     ] = None,
+    adapt_steps: Annotated[
+        list[int] | None,
+        typer.Option(help="As --adapt-minutes with a budget of optimiser steps "
+                          "(dgcgnn+adapt<N>steps): the same weights however busy the machine."),
+    ] = None,
 ):
     """Localize held-out photos of real captures against maps re-triangulated without them."""
     from .. import benchmark
@@ -121,5 +126,6 @@ def localization(
     md = benchmark.main(shared or layout.shared_folder(), output, scene or (), split,
                         matcher or ("sift-nn", "dgcgnn"), solver or ("opencv", "pycolmap"),
                         options, folds, console=console, adapt_minutes=adapt_minutes or (),
-                        adapt_recipe=AdaptConfig(weights=weights))
+                        adapt_recipe=AdaptConfig(weights=weights),
+                        adapt_steps=adapt_steps or ())
     console.print(f"benchmark: {md}")

@@ -334,7 +334,12 @@ def localize(
     overrides = {"solver": solver, "method": method, "max_error_px": max_error_px,
                  "iterations": iterations, "confidence": confidence, "seed": seed}
     options = matcher_options(matcher, weights, merge, match_threshold, bf16)
-    verify_conf = _verify(matcher, verify, min_inliers, min_coverage, max_rival_ratio)
+
+    def verify_conf(matches: Path | None = None):
+        return _verify(matcher, _adapted(weights, matches, adapt_minutes), verify,
+                       min_inliers, min_coverage, max_rival_ratio)
+
+    verify_conf()  # bad thresholds are refused before any work
     check_count("--topk", topk)
     if dataset is not None or scene is not None:
         given = [name for name, value in (("--images", images), ("--sfm", sfm),
@@ -349,7 +354,7 @@ def localize(
             raise DgclocError("--adapt-minutes is for a whole run on your own scene (--images "
                               "and --sfm); adapt a benchmark scene's map with `dgcloc adapt`")
         _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk,
-                          overrides, verify_conf)
+                          overrides, verify_conf())
         return
     pnp = configure("default", overrides)
     if workdir is None:
@@ -372,7 +377,7 @@ def localize(
             in_workdir(features, workdir, layout.FEATURES, "--features"),
             in_workdir(map_path, workdir, layout.MAP, "--map"), matches,
             output_path or layout.poses_for_matches(matches, workdir), queries, pnp,
-            verify_conf, gt, units, console=console)
+            verify_conf(matches), gt, units, console=console)
         return
     if output_path is not None:
         raise DgclocError("--output is for stage mode (--matches); a whole run writes into "
@@ -384,15 +389,31 @@ def localize(
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
               RunConfig(matcher=matcher, topk=topk or 10, pnp=pnp, units=units,
-                        matcher_options=options, verify=verify_conf,
+                        matcher_options=options, verify=verify_conf(),
                         adapt_minutes=adapt_minutes),
               console=console)
     console.print(f"{localized(out.results)} → {out.poses}")
     console.print(f"report: {out.report}")
 
 
-def _verify(matcher: str, enabled: bool, min_inliers: int | None, min_coverage: float | None,
-            max_rival_ratio: float | None):
+def _adapted(weights: Path | None, matches: Path | None, adapt_minutes: float | None) -> bool:
+    """Whether the poses come from scene-adapted weights (they verify with their own rule):
+    adapted in this run, given as --weights, or named by the matches file's provenance."""
+    if adapt_minutes is not None:
+        return True
+    if matches is not None and matches.is_file():
+        from ..provenance import read_h5_file
+
+        return "adapted_to_map" in read_h5_file(matches, "match").settings.get("matcher", {})
+    if weights is not None and weights.is_file():
+        from ..model import read_adaptation
+
+        return read_adaptation(weights) is not None
+    return False
+
+
+def _verify(matcher: str, adapted: bool, enabled: bool, min_inliers: int | None,
+            min_coverage: float | None, max_rival_ratio: float | None):
     """The matcher's verification rule with the thresholds the user gave."""
     from dataclasses import replace
 
@@ -403,7 +424,7 @@ def _verify(matcher: str, enabled: bool, min_inliers: int | None, min_coverage: 
     if given and not enabled:
         raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio are "
                           "verification thresholds; they cannot be given with --no-verify")
-    return replace(default_for(matcher), enabled=enabled, **given)
+    return replace(default_for(matcher, adapted), enabled=enabled, **given)
 
 
 def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk, overrides,

@@ -68,18 +68,23 @@ class DGCGNNMatcher:
     def __init__(self, weights: str | Path | None = None, merge: str = "after",
                  threshold: float = MATCH_THRESHOLD, bf16: bool = False, **options):
         from .. import load_matcher
+        from ..model import read_adaptation
 
         self.conf = DGCGNNMatcherConfig(
             weights=Path(weights) if weights is not None else None, merge=merge,
             threshold=threshold, bf16=bf16, **options,
         )
         self.model = load_matcher(self.conf.weights)
+        self.adaptation = read_adaptation(self.conf.weights_path)
 
     def describe(self) -> dict:
         """Settings and the weights' content digest (not their path, which may move)."""
         settings = {k: v for k, v in asdict(self.conf).items() if k != "weights"}
-        return {"name": self.name, **settings,
-                "weights_sha256": file_digest(self.conf.weights_path)}
+        described = {"name": self.name, **settings,
+                     "weights_sha256": file_digest(self.conf.weights_path)}
+        if self.adaptation is not None:  # only then: other fingerprints stay as they were
+            described["adapted_to_map"] = self.adaptation["map"]
+        return described
 
     def _subsample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         if n <= self.conf.max_points:

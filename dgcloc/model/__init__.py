@@ -11,7 +11,8 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    ".checkpoint": ("WeightsError", "import_authors_checkpoint", "load_matcher", "save_matcher"),
+    ".checkpoint": ("WeightsError", "import_authors_checkpoint", "load_matcher", "read_adaptation",
+                    "save_matcher"),
     ".config": ("MATCH_THRESHOLD", "DGCGNNConfig"),
     ".dgcgnn": ("DGCGNN",),
 }

@@ -157,6 +157,18 @@ def _read(path: Path) -> tuple[DGCGNNConfig, dict[str, Tensor]]:
     return _convert_authors(ckpt, path)
 
 
+def read_adaptation(path: str | Path) -> dict | None:
+    """The ``adaptation`` mark of a dgcloc weights file (None: not scene-adapted)."""
+    ckpt = load_torch_file(Path(path), "weights", WeightsError)
+    if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
+        mark = ckpt.get("adaptation")
+        if mark is not None and not (isinstance(mark, dict) and all(
+                isinstance(k, str) and isinstance(v, str | int) for k, v in mark.items())):
+            raise WeightsError("bad adaptation record", path)
+        return mark
+    return None
+
+
 def load_matcher(path: str | Path, device: str | torch.device = "cpu") -> DGCGNN:
     """Load a dgcloc weights file or an authors' Lightning checkpoint, in eval mode.
 
@@ -173,11 +185,14 @@ def load_matcher(path: str | Path, device: str | torch.device = "cpu") -> DGCGNN
     return model.to(device).eval()
 
 
-def save_matcher(model: DGCGNN, path: str | Path, half: bool = False) -> None:
+def save_matcher(model: DGCGNN, path: str | Path, half: bool = False,
+                 adaptation: dict[str, str | int] | None = None) -> None:
     """Write ``model`` in dgcloc's format (loadable with ``torch.load(weights_only=True)``).
 
     ``half`` stores the weight matrices in float16 (half the size, as the shipped weights);
-    buffers and scalars stay float32. Loading casts back to float32.
+    buffers and scalars stay float32. Loading casts back to float32. ``adaptation`` marks
+    weights fine-tuned to one map (``dgcloc adapt``: the map's digest, the steps), which
+    verify with their own rule (:func:`dgcloc.verification.default_for`).
     """
     buffers = {name for name, _ in model.named_buffers()}
 
@@ -193,6 +208,8 @@ def save_matcher(model: DGCGNN, path: str | Path, half: bool = False) -> None:
         "config": dataclasses.asdict(model.cfg),
         "state_dict": {k: stored(k, v) for k, v in model.state_dict().items()},
     }
+    if adaptation is not None:
+        payload["adaptation"] = dict(adaptation)
     with atomic_path(Path(path)) as tmp:
         torch.save(payload, tmp)
 

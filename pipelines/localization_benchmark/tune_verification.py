@@ -2,6 +2,9 @@
 
     python pipelines/localization_benchmark/tune_verification.py outputs/benchmark/records.json
 
+Several records files may be given (e.g. the benchmark's and those of tune_adaptation.py); a
+run found in two of them counts once. Scene-adapted weights (``dgcgnn+adapt5min``,
+``…30steps``, every recipe) are pooled as one family, ``dgcgnn+adapt``, with a rule of its own.
 For every rule on a grid (fewest inliers × least image coverage × largest rival-pose ratio),
 it scores the runs of the
 validation scenes (the registry in dgcloc/benchmark.py says which; evaluation scenes are
@@ -21,21 +24,40 @@ from pathlib import Path
 
 from dgcloc.benchmark import SCENES, load_records, merge_folds, summarize
 from dgcloc.benchmark_report import pooled
-from dgcloc.verification import VerifyConfig, default_for
+from dgcloc.verification import VerifyConfig, default_for, rule_family
 
 MIN_INLIERS = (4, 8, 12, 16, 20, 25, 30, 40, 50, 60, 80)
 MIN_COVERAGE = (0.0, 0.05, 0.1, 0.15, 0.2)
 MAX_RIVAL_RATIO = (1.0, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3)
 
 
-def main(records_path: Path) -> dict[str, VerifyConfig]:
+def validation_runs(records_paths: list[Path]) -> list:
+    """The validation scenes' runs of every file; a query result found in two files (the same
+    scene, matcher, solver, query and errors: e.g. the zero-shot runs every file holds)
+    counts once."""
     validation = {s.name for s in SCENES if s.split == "validation"}
-    runs = [r for r in merge_folds(load_records(records_path)) if r.scene in validation]
+    runs, seen = [], set()
+    for path in records_paths:
+        for r in merge_folds(load_records(path)):
+            if r.scene not in validation:
+                continue
+            keys = [(r.scene, r.matcher, r.solver, q.name, q.translation_rel, q.rotation_deg)
+                    for q in r.queries]
+            r.queries = [q for q, key in zip(r.queries, keys, strict=True) if key not in seen]
+            seen.update(keys)
+            if r.queries:
+                runs.append(r)
+    return runs
+
+
+def main(records_paths: list[Path]) -> dict[str, VerifyConfig]:
+    runs = validation_runs(records_paths)
     print(f"validation scenes: {', '.join(sorted({r.scene for r in runs}))}")
     chosen = {}
-    for matcher in sorted({r.matcher for r in runs}):
-        groups = {solver: [r for r in runs if (r.matcher, r.solver) == (matcher, solver)]
-                  for solver in sorted({r.solver for r in runs if r.matcher == matcher})}
+    for matcher in sorted({rule_family(r.matcher) for r in runs}):
+        mine = [r for r in runs if rule_family(r.matcher) == matcher]
+        groups = {solver: [r for r in mine if r.solver == solver]
+                  for solver in sorted({r.solver for r in mine})}
         current, best = default_for(matcher), None
         for inliers, cov, rival in itertools.product(MIN_INLIERS, MIN_COVERAGE, MAX_RIVAL_RATIO):
             rule = VerifyConfig(min_inliers=inliers, min_coverage=cov, max_rival_ratio=rival)
@@ -59,12 +81,14 @@ def main(records_path: Path) -> dict[str, VerifyConfig]:
         for solver, group in groups.items():
             for r in group:
                 s = summarize(r, rule)
-                print(f"  {r.scene:15s} {solver:8s} accepted {s['accepted']}/{s['queries']} "
-                      f"recall@1%,2° {s['recall@0.01,2']:.2f} wrong {s['wrong_accepted']}")
+                print(f"  {r.scene:15s} {r.matcher:22s} {solver:8s} accepted "
+                      f"{s['accepted']}/{s['queries']} recall@1%,2° {s['recall@0.01,2']:.2f} "
+                      f"wrong {s['wrong_accepted']}")
     return chosen
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("records", type=Path, help="records.json of `dgcloc benchmark`")
+    parser.add_argument("records", type=Path, nargs="+",
+                        help="records.json of `dgcloc benchmark` (or of tune_adaptation.py)")
     main(parser.parse_args().records)

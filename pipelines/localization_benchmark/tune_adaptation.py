@@ -1,0 +1,112 @@
+"""Choose the scene-adaptation recipe on the localization benchmark's validation scenes only.
+
+    python pipelines/localization_benchmark/tune_adaptation.py run [--recipe NAME ...]
+    python pipelines/localization_benchmark/tune_adaptation.py table
+
+``run`` adapts the shipped weights to every validation fold map with each recipe of
+:data:`RECIPES` (one change at a time from ``base``, the AdaptConfig defaults) for a budget of
+optimiser *steps* — the same weights whether or not the machine is busy, so two recipes may run
+side by side with ``--threads 1`` — and localizes the fold's queries with the adapted and the
+zero-shot weights (``dgcloc benchmark localization --split validation --adapt-steps N``). The
+evaluation scenes are never run. ``table`` prints, per recipe, the recall of every pose at
+(1 % of depth, 2°) with both solvers, the median error and the wrong poses that the shipped
+verification rule would accept.
+
+Choice rule (docs/model_card.md, "Scene adaptation"): the recipe with the most queries within
+(1 %, 2°) over both solvers; a variant replaces ``base`` only when it gains at least one query
+over it, ties go to the lower median error.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from dgcloc import benchmark, layout
+from dgcloc.adapt import AdaptConfig
+from dgcloc.benchmark import THRESHOLDS, accepted, load_records, merge_folds, within
+from dgcloc.verification import default_for
+
+LATER_LAYERS = ("transport_cost", "pos_encoder", "color_encoder", "global_graph", "init_layers")
+RECIPES: dict[str, dict] = {
+    "base": {},
+    "reference-loss": {"loss": "reference"},
+    "lr-3e-4": {"lr": 3e-4},
+    "later-layers": {"freeze": LATER_LAYERS},  # only cluster attention and classifier adapt
+    "outliers-0-1": {"outlier_rate": (0.0, 1.0)},
+    "pairs-1": {"pairs_per_image": 1},
+}
+
+
+def run(output: Path, recipes: list[str], steps: int, folds: int, threads: int | None,
+        shared: Path | None) -> None:
+    for name in recipes:
+        recipe = AdaptConfig(threads=threads, **RECIPES[name])
+        print(f"recipe {name}: {recipe}")
+        benchmark.main(shared or layout.shared_folder(), output / name, split="validation",
+                       matcher_names=("dgcgnn",), folds=folds, adapt_recipe=recipe,
+                       adapt_steps=[steps], scene_cache=output / "scenes")
+
+
+def _score(runs) -> dict:
+    """Queries within (1 %, 2°), their total, the median error (% of depth) and the wrong poses
+    the matcher's verification rule accepts, pooled over scenes."""
+    strict, loose = THRESHOLDS
+    queries = [q for r in runs for q in r.queries]
+    errors = [q.translation_rel if q.estimated else np.inf for q in queries]
+    rule = default_for(runs[0].matcher)
+    wrong = sum(1 for q in queries if accepted(q, rule) and not within(q, loose))
+    good = sum(1 for q in queries if within(q, strict))
+    return {"good": good, "queries": len(queries), "median": 100 * float(np.median(errors)),
+            "wrong_accepted": wrong}
+
+
+def table(output: Path) -> str:
+    rows = ["| recipe | matcher | solver | within (1 %, 2°) | median error (% of depth) | "
+            "wrong poses the rule accepts |", "|---|---|---|---|---|---|"]
+    totals = {}
+    for path in sorted(output.glob("*/records.json")):
+        runs = merge_folds(load_records(path))
+        for matcher in sorted({r.matcher for r in runs}):
+            for solver in sorted({r.solver for r in runs}):
+                group = [r for r in runs if (r.matcher, r.solver) == (matcher, solver)]
+                s = _score(group)
+                label = "zero-shot" if "+" not in matcher else path.parent.name
+                rows.append(f"| {label} | {matcher} | {solver} | {s['good']}/{s['queries']} | "
+                            f"{s['median']:.2f} | {s['wrong_accepted']} |")
+                if "+" in matcher:
+                    total = totals.setdefault(label, [0, []])
+                    total[0] += s["good"]
+                    total[1].append(s["median"])
+    ranked = sorted(totals.items(), key=lambda kv: (-kv[1][0], float(np.mean(kv[1][1]))))
+    rows.append("")
+    rows += [f"{name}: {good} queries within (1 %, 2°) over both solvers, mean median error "
+             f"{np.mean(medians):.2f} %" for name, (good, medians) in ranked]
+    base = totals.get("base")
+    if base is not None and ranked:
+        name, (good, _) = ranked[0]
+        chosen = name if good >= base[0] + 1 else "base"
+        rows.append(f"chosen: {chosen}")
+    text = "\n".join(rows)
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=("run", "table"))
+    parser.add_argument("--output", type=Path, default=Path("outputs/tune_adaptation"))
+    parser.add_argument("--recipe", action="append", choices=sorted(RECIPES),
+                        help="recipes to run (repeatable; default all)")
+    parser.add_argument("--steps", type=int, default=30,
+                        help="optimiser steps per fold map (30 ≈ 2 min on 2 cores)")
+    parser.add_argument("--folds", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--shared", type=Path, default=None)
+    args = parser.parse_args()
+    if args.command == "run":
+        run(args.output, args.recipe or list(RECIPES), args.steps, args.folds, args.threads,
+            args.shared)
+    table(args.output)
