@@ -55,7 +55,8 @@ class AdaptConfig:
     steps: int | None = bounded(None, COUNT, "--steps")  # given: the budget is in steps
     lr: float = bounded(1e-4, POSITIVE, "--lr")
     batch_size: int = bounded(8, COUNT, "--batch-size")
-    outlier_rate: tuple[float, float] = (0.5, 1.0)  # drawn per sample and epoch (spec §1.7)
+    # drawn per sample and epoch (spec §1.7); None: natural ratios, the pairs as they are
+    outlier_rate: tuple[float, float] | None = (0.5, 1.0)
     loss: str = "balanced"  # OT loss, dgcloc.model.losses.OT_LOSSES
     freeze: tuple[str, ...] = ()  # modules kept fixed, e.g. ("pos_encoder", "color_encoder")
     pairs_per_image: int = bounded(3, COUNT, "--pairs-per-image")
@@ -67,12 +68,13 @@ class AdaptConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
-        low, high = self.outlier_rate
-        for value in (low, high):
-            check_number("--outlier-rate", value, UNIT_INTERVAL)
-        if low > high:
-            raise DgclocError(f"--outlier-rate must be low,high with low ≤ high, got "
-                              f"{low},{high}")
+        if self.outlier_rate is not None:
+            low, high = self.outlier_rate
+            for value in (low, high):
+                check_number("--outlier-rate", value, UNIT_INTERVAL)
+            if low > high:
+                raise DgclocError(f"--outlier-rate must be low,high with low ≤ high, got "
+                                  f"{low},{high}")
         if self.pairs_per_image > MAX_PAIRS_PER_IMAGE:
             raise DgclocError(f"--pairs-per-image must be at most {MAX_PAIRS_PER_IMAGE}, got "
                               f"{self.pairs_per_image}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from .benchmark import (
     within,
 )
 from .io.atomic import atomic_path, write_text_atomic
-from .verification import VerifyConfig, default_for
+from .verification import ADAPTED, VerifyConfig, default_for
 
 # Each run's matcher default (None) and no verification.
 RULES: dict[str, VerifyConfig | None] = {"verified (default)": None,
@@ -109,6 +110,53 @@ def solver_table(records: Sequence[RunRecord]) -> str:
     return "\n".join(out)
 
 
+def adaptation_table(records: Sequence[RunRecord]) -> str:
+    """Markdown: per split, solver and output, each scene's queries within (1 %, 2°) for the
+    zero-shot DGC-GNN and every adapted budget; the mean recall over scenes and the largest
+    loss of one scene against zero-shot (the adaptation issue's acceptance measure)."""
+    labels = sorted({r.matcher for r in records if ADAPTED in r.matcher},
+                    key=lambda m: (m.endswith("steps"), float(re.sub(r"[^0-9.]", "", m) or 0)))
+    if not labels:
+        return ""
+    columns = ["dgcgnn", *labels]
+    strict = THRESHOLDS[0]
+    out = []
+    for split in ("evaluation", "validation"):
+        for solver in sorted({r.solver for r in records}):
+            for output, rule in RULES.items():
+                runs = {(r.scene, r.matcher): r for r in records
+                        if (r.split, r.solver) == (split, solver) and r.matcher in columns}
+                scenes = sorted({scene for scene, _ in runs})
+                if not scenes:
+                    continue
+                out.append(f"#### {split}, {solver}, {output}\n\n| scene | "
+                           + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
+                good = {}
+                for scene in scenes:
+                    cells = []
+                    for m in columns:
+                        r = runs.get((scene, m))
+                        if r is None:
+                            cells.append("–")
+                            continue
+                        verify = rule_for(m, rule)
+                        n = sum(1 for q in r.queries if accepted(q, verify) and within(q, strict))
+                        good[scene, m] = (n, len(r.queries))
+                        cells.append(f"{n}/{len(r.queries)}")
+                    out.append(f"| {scene} | " + " | ".join(cells) + " |")
+                means, worst = [], []
+                for m in columns:
+                    rates = [good[s, m][0] / good[s, m][1] for s in scenes if (s, m) in good]
+                    means.append(f"{100 * np.mean(rates):.0f} %" if rates else "–")
+                    losses = [good[s, "dgcgnn"][0] - good[s, m][0] for s in scenes
+                              if (s, m) in good and (s, "dgcgnn") in good]
+                    worst.append(str(max(losses)) if losses and m != "dgcgnn" else "–")
+                out.append("| mean recall over scenes | " + " | ".join(means) + " |")
+                out.append("| largest loss of one scene (queries) | " + " | ".join(worst)
+                           + " |\n")
+    return "\n".join(out)
+
+
 def plot(records: Sequence[RunRecord], path: Path) -> None:
     """Cumulative relative translation error of the evaluation queries, every pose and verified."""
     from matplotlib.figure import Figure
@@ -154,6 +202,11 @@ def write_report(records: Sequence[RunRecord], output: Path,
     if {r.solver for r in records} >= {"opencv", "pycolmap"}:
         text += ("\n## OpenCV against pycolmap\n\nMedian camera-centre error of every estimated "
                  "pose (% of depth), same matches.\n\n" + solver_table(records) + "\n")
+    adapted = adaptation_table(records)
+    if adapted:
+        text += ("\n## Scene adaptation against zero-shot\n\nQueries within (1 %, 2°) per "
+                 "scene; each output's rule (verified: the matcher's, adapted weights' own).\n\n"
+                 + adapted + "\n")
     write_text_atomic(md, text)
     plot(records, output / "benchmark.png")
     summary = [{**summarize(r, rule_for(r.matcher, rule)), "output": label} for r in records
@@ -164,4 +217,4 @@ def write_report(records: Sequence[RunRecord], output: Path,
     return md
 
 
-__all__ = ["plot", "pooled", "solver_table", "tables", "within", "write_report"]
+__all__ = ["adaptation_table", "plot", "pooled", "solver_table", "tables", "within", "write_report"]

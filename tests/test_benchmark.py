@@ -101,3 +101,20 @@ def test_adaptation_budgets_and_labels():
         benchmark.adapt_budgets(steps=[0])
     with pytest.raises(DgclocError, match="--adapt-minutes"):
         benchmark.adapt_budgets(minutes=[-1])
+
+
+def test_adaptation_table_counts_scenes_and_the_largest_loss():
+    from dgcloc.benchmark_report import adaptation_table
+
+    def run(scene, matcher, errors):
+        return RunRecord(scene, "evaluation", matcher, "opencv", 1.0,
+                         [query(f"q{i}", t, 0.5) for i, t in enumerate(errors)])
+
+    records = [run("a", "dgcgnn", [0.005, 0.5]), run("a", "dgcgnn+adapt2min", [0.5, 0.5]),
+               run("b", "dgcgnn", [0.5, 0.5]), run("b", "dgcgnn+adapt2min", [0.005, 0.005])]
+    text = adaptation_table(records)
+    every = text.split("#### evaluation, opencv, every pose")[1]
+    assert "| a | 1/2 | 0/2 |" in every and "| b | 0/2 | 2/2 |" in every
+    assert "| mean recall over scenes | 25 % | 50 % |" in every
+    assert "| largest loss of one scene (queries) | – | 1 |" in every
+    assert adaptation_table([records[0]]) == ""

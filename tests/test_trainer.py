@@ -160,3 +160,31 @@ def test_fine_tune_from_weights_with_frozen_modules(tmp_path, caches):
                        freeze=["nope"]))
     with pytest.raises(DgclocError, match="either init_weights or model"):
         TrainConfig(init_weights=str(DEFAULT_WEIGHTS), model={"use_color": False})
+
+
+def test_natural_ratios_with_the_balanced_loss_do_not_collapse(tmp_path):
+    """At natural outlier ratios (the samples as stored, ≤ 256 keypoints against the db view's
+    points) the balanced loss falls and the model still predicts matches: no all-dustbin
+    collapse (issue 16)."""
+    from dgcloc.features import ExtractConfig
+    from dgcloc.training.cache import build_cache as build
+    from dgcloc.training.synthetic import SyntheticConfig, SyntheticSource, TextureBank
+
+    source = SyntheticSource(TextureBank.from_folders([DEMO_IMAGES]), SyntheticConfig(
+        width=320, height=240, focal=(225.0, 300.0),
+        extract=ExtractConfig(max_keypoints=256, keep_descriptors=False)))
+    cache = build(source, tmp_path / "natural.h5", 4, seed=0, progress=False)
+    trainer = Trainer(TrainConfig(
+        output=str(tmp_path / "run"), train_caches=[str(cache)], batch_size=2, epochs=100,
+        max_steps=16, outlier_rate=None, loss="balanced", lr=1e-3, checkpoint_every=1000,
+        seed=3, num_threads=1))
+    item = trainer.train_sets[0][0]
+    gt = item["mask"][:-1, :-1].sum()
+    assert gt < 0.5 * min(item["mask"].shape)  # natural: most of both sides are outliers
+    trainer.fit(progress=False)
+    first, last = np.mean(losses(trainer)[:4]), np.mean(losses(trainer)[-4:])
+    assert last < first - 0.05, (first, last)
+    trainer.model.eval()
+    with torch.no_grad():
+        out = trainer.model(item["pts2d"], item["color2d"], item["pts3d"], item["color3d"])
+    assert len(out["matches"]) > 0

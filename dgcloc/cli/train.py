@@ -69,6 +69,18 @@ def train(
     console.print_json(data=summary)
 
 
+def _recipe_default(name: str) -> str:
+    """The recipe's default for an option's help (dgcloc.adapt.AdaptConfig is its one home)."""
+    from ..adapt import AdaptConfig
+
+    value = getattr(AdaptConfig(), name)
+    if name == "outlier_rate":
+        return "natural" if value is None else f"{value[0]:g},{value[1]:g}"
+    if name == "freeze":
+        return "none" if not value else " ".join(value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def adapt(
     images: Annotated[Path, typer.Option(help="The map's image folder.")],
     sfm: Annotated[Path, typer.Option(help="The map's COLMAP model (database images).")],
@@ -79,27 +91,32 @@ def adapt(
                                        "an imported or authors' checkpoint works too).")
     ] = None,
     minutes: Annotated[
-        float | None, typer.Option(help="Training-time budget (default: 8, unless --steps).")
+        float | None, typer.Option(help="Training-time budget (default: "
+                                        f"{_recipe_default('minutes')}, unless --steps).")
     ] = None,
     steps: Annotated[int | None, typer.Option(help="Step budget instead of minutes.")] = None,
     holdout: Annotated[
         list[str] | None,
         typer.Option(help="Images held out of the map (queries): never used. Repeatable."),
     ] = None,
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
-    batch_size: Annotated[int, typer.Option(help="Samples per step.")] = 8,
-    outlier_rate: Annotated[
-        str, typer.Option(help="Outlier ratio range drawn per sample, low,high.")
-    ] = "0.5,1.0",
-    loss: Annotated[str, typer.Option(help="OT loss: balanced | reference.")] = "balanced",
+    lr: Annotated[float | None, typer.Option(
+        help=f"Adam learning rate (default: {_recipe_default('lr')}).")] = None,
+    batch_size: Annotated[int | None, typer.Option(
+        help=f"Samples per step (default: {_recipe_default('batch_size')}).")] = None,
+    outlier_rate: Annotated[str | None, typer.Option(
+        help="Outlier ratio range drawn per sample, low,high; 'natural': the pairs as they are "
+             f"(default: {_recipe_default('outlier_rate')}).")] = None,
+    loss: Annotated[str | None, typer.Option(
+        help=f"OT loss: balanced | reference (default: {_recipe_default('loss')}).")] = None,
     freeze: Annotated[
         list[str] | None,
-        typer.Option(help="Model module kept fixed (e.g. pos_encoder). Repeatable."),
+        typer.Option(help="Model module kept fixed (e.g. pos_encoder). Repeatable (default: "
+                          f"{_recipe_default('freeze')})."),
     ] = None,
-    pairs_per_image: Annotated[
-        int, typer.Option(help="Covisible db images each db image is paired with.")
-    ] = 3,
-    seed: Annotated[int, typer.Option(help="Seed (same seed, same run).")] = 0,
+    pairs_per_image: Annotated[int | None, typer.Option(
+        help="Covisible db images each db image is paired with (default: "
+             f"{_recipe_default('pairs_per_image')}).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed (same seed, same run).")] = None,
     threads: Annotated[
         int | None, typer.Option(help="CPU threads (1: bit-reproducible).")
     ] = None,
@@ -115,15 +132,29 @@ def adapt(
 
     if minutes is not None and steps is not None:
         raise DgclocError("give --minutes or --steps, not both")
-    try:
-        low, high = (float(v) for v in outlier_rate.split(","))
-    except ValueError:
-        raise DgclocError(f"--outlier-rate must be low,high, got {outlier_rate!r}") from None
-    conf = AdaptConfig(
-        weights=weights, minutes=8.0 if minutes is None else minutes, steps=steps, lr=lr,
-        batch_size=batch_size, outlier_rate=(low, high), loss=loss, freeze=tuple(freeze or ()),
-        pairs_per_image=pairs_per_image, seed=seed, threads=threads)
+    given = {k: v for k, v in {
+        "weights": weights, "minutes": minutes, "steps": steps, "lr": lr,
+        "batch_size": batch_size, "loss": loss, "pairs_per_image": pairs_per_image, "seed": seed,
+        "threads": threads, "freeze": None if freeze is None else tuple(freeze)}.items()
+        if v is not None}  # options not given keep the recipe's defaults
+    if steps is not None:
+        given["minutes"] = None  # the budget is in steps
+    if outlier_rate is not None:
+        given["outlier_rate"] = _outlier_rate(outlier_rate)
+    conf = AdaptConfig(**given)
     record = adapt_main(images, sfm, output, conf, holdout or (), workdir, console=console)
     console.print(f"adapted weights: {record.output} ({record.steps} steps, "
                   f"{record.train_minutes:.2f} min, {record.samples} samples from "
                   f"{record.images} db images); use them with --weights")
+
+
+def _outlier_rate(text: str) -> tuple[float, float] | None:
+    from ..errors import DgclocError
+
+    if text == "natural":
+        return None
+    try:
+        low, high = (float(v) for v in text.split(","))
+    except ValueError:
+        raise DgclocError(f"--outlier-rate must be low,high or natural, got {text!r}") from None
+    return low, high

@@ -75,7 +75,9 @@ class TrainConfig:
     # its checkpoint already spent.
     max_minutes: float | None = bounded(None, POSITIVE, "max_minutes")
     seed: int = bounded(93, NON_NEGATIVE_INT)
-    outlier_rate: tuple[float, float] = (0.5, 0.5)
+    # Outlier ratio range drawn per sample (spec §1.7); None: natural ratios, every keypoint
+    # and point of the pair as localization sees them (85-95 % of the 2D side are outliers).
+    outlier_rate: tuple[float, float] | None = (0.5, 0.5)
     npts: tuple[int, int] = (100, 1024)
     # steps between resumable checkpoints
     checkpoint_every: int = bounded(50, COUNT, "checkpoint_every")
@@ -98,6 +100,8 @@ class TrainConfig:
         check_fields(self)
         for name, bounds in (("outlier_rate", UNIT_INTERVAL), ("npts", COUNT)):
             pair = getattr(self, name)
+            if pair is None and name == "outlier_rate":
+                continue
             if not isinstance(pair, list | tuple) or len(pair) != 2:
                 raise DgclocError(f"{name} must be a [low, high] pair, got {pair!r}")
             for value in pair:
@@ -237,14 +241,15 @@ class Trainer:
 
     def _train_sets(self) -> list:
         cfg = self.cfg
-        sets: list = [CachedSampleDataset(Path(p), tuple(cfg.outlier_rate), tuple(cfg.npts),
-                                          cfg.seed) for p in cfg.train_caches]
+        rate = None if cfg.outlier_rate is None else tuple(cfg.outlier_rate)
+        sets: list = [CachedSampleDataset(Path(p), rate, tuple(cfg.npts), cfg.seed)
+                      for p in cfg.train_caches]
         if cfg.synthetic_per_epoch:
             if not cfg.synthetic_textures:
                 raise DgclocError("synthetic_per_epoch needs synthetic_textures (a photo folder)")
             source = make_source("synthetic", textures=[Path(t) for t in cfg.synthetic_textures])
             sets.append(SyntheticDataset(source, cfg.synthetic_per_epoch, cfg.seed,
-                                         tuple(cfg.outlier_rate), tuple(cfg.npts)))
+                                         rate, tuple(cfg.npts)))
         if not sets:
             raise DgclocError("no training data: give train_caches or synthetic_per_epoch")
         return sets

@@ -36,6 +36,7 @@ RECIPES: dict[str, dict] = {
     "lr-3e-4": {"lr": 3e-4},
     "later-layers": {"freeze": LATER_LAYERS},  # only cluster attention and classifier adapt
     "outliers-0-1": {"outlier_rate": (0.0, 1.0)},
+    "natural": {"outlier_rate": None},  # the pairs as they are, as localization sees them
     "pairs-1": {"pairs_per_image": 1},
 }
 
@@ -64,31 +65,39 @@ def _score(runs) -> dict:
 
 
 def table(output: Path) -> str:
-    rows = ["| recipe | matcher | solver | within (1 %, 2°) | median error (% of depth) | "
-            "wrong poses the rule accepts |", "|---|---|---|---|---|---|"]
-    totals = {}
+    """Markdown: zero-shot once, then every recipe's adapted runs; the ranking and the choice
+    (made only when every recipe has run on the same queries)."""
+    rows = ["| recipe | solver | within (1 %, 2°) | median error (% of depth) | "
+            "wrong poses the rule accepts |", "|---|---|---|---|---|"]
+    totals, zero_shot = {}, None
     for path in sorted(output.glob("*/records.json")):
         runs = merge_folds(load_records(path))
         for matcher in sorted({r.matcher for r in runs}):
+            adapted = "+" in matcher
+            if not adapted and zero_shot is not None:
+                continue
+            label = path.parent.name if adapted else "zero-shot"
             for solver in sorted({r.solver for r in runs}):
-                group = [r for r in runs if (r.matcher, r.solver) == (matcher, solver)]
-                s = _score(group)
-                label = "zero-shot" if "+" not in matcher else path.parent.name
-                rows.append(f"| {label} | {matcher} | {solver} | {s['good']}/{s['queries']} | "
+                s = _score([r for r in runs if (r.matcher, r.solver) == (matcher, solver)])
+                rows.append(f"| {label} | {solver} | {s['good']}/{s['queries']} | "
                             f"{s['median']:.2f} | {s['wrong_accepted']} |")
-                if "+" in matcher:
-                    total = totals.setdefault(label, [0, []])
-                    total[0] += s["good"]
-                    total[1].append(s["median"])
-    ranked = sorted(totals.items(), key=lambda kv: (-kv[1][0], float(np.mean(kv[1][1]))))
+                if adapted:
+                    total = totals.setdefault(label, {"good": 0, "queries": 0, "medians": []})
+                    total["good"] += s["good"]
+                    total["queries"] += s["queries"]
+                    total["medians"].append(s["median"])
+            zero_shot = zero_shot or (None if adapted else label)
+    ranked = sorted(totals.items(),
+                    key=lambda kv: (-kv[1]["good"], float(np.mean(kv[1]["medians"]))))
     rows.append("")
-    rows += [f"{name}: {good} queries within (1 %, 2°) over both solvers, mean median error "
-             f"{np.mean(medians):.2f} %" for name, (good, medians) in ranked]
-    base = totals.get("base")
-    if base is not None and ranked:
-        name, (good, _) = ranked[0]
-        chosen = name if good >= base[0] + 1 else "base"
-        rows.append(f"chosen: {chosen}")
+    rows += [f"{name}: {t['good']}/{t['queries']} within (1 %, 2°) over both solvers, mean "
+             f"median error {np.mean(t['medians']):.2f} %" for name, t in ranked]
+    complete = len({t["queries"] for t in totals.values()}) == 1
+    if "base" in totals and complete:
+        name, best = ranked[0]
+        rows.append(f"chosen: {name if best['good'] >= totals['base']['good'] + 1 else 'base'}")
+    elif totals:
+        rows.append("no choice yet: the recipes have not all run on the same queries")
     text = "\n".join(rows)
     print(text)
     return text
