@@ -556,6 +556,30 @@ def test_cached_dataset_outlier_control_per_epoch(tmp_path):
     assert raw.sample(0).equals(toy_samples(1)[0])
 
 
+def test_natural_fraction_mixes_stored_and_controlled_samples(tmp_path):
+    """The schedule towards natural ratios: a fraction of the items come as stored, drawn per
+    (seed, epoch, item); the trainer ramps it linearly."""
+    from dgcloc.training.trainer import TrainConfig, Trainer
+
+    stored = toy_samples(40)
+    path = cache_format.write_samples(tmp_path / "s.h5", stored)
+    ds = datasets.CachedSampleDataset(path, (0.5, 0.5), (100, 1024), seed=0)
+    ds.set_epoch(0, natural_fraction=1.0)
+    assert all(ds.sample(i).equals(stored[i]) for i in range(40))
+    ds.set_epoch(0, natural_fraction=0.5)
+    natural = [ds.sample(i).equals(stored[i]) for i in range(40)]
+    assert 10 < sum(natural) < 30 and natural == [ds.sample(i).equals(stored[i])
+                                                  for i in range(40)]
+    ds.set_epoch(0)
+    assert not any(ds.sample(i).equals(stored[i]) for i in range(40))
+    trainer = Trainer(TrainConfig(output=str(tmp_path / "run"), train_caches=[str(path)],
+                                  natural_schedule=(0.2, 1.0, 4)))
+    assert [trainer.natural_fraction(e) for e in (0, 2, 4, 9)] == pytest.approx(
+        [0.2, 0.6, 1.0, 1.0])
+    with pytest.raises(DgclocError, match="natural_schedule"):
+        TrainConfig(train_caches=[str(path)], natural_schedule=(0.2, 1.5, 4))
+
+
 def test_synthetic_dataset_varies_by_epoch():
     src = ListSource(toy_samples(4))
     ds = datasets.SyntheticDataset(src, length=2, seed=5, outlier_rate=None)

@@ -78,6 +78,10 @@ class TrainConfig:
     # Outlier ratio range drawn per sample (spec §1.7); None: natural ratios, every keypoint
     # and point of the pair as localization sees them (85-95 % of the 2D side are outliers).
     outlier_rate: tuple[float, float] | None = (0.5, 0.5)
+    # Schedule from controlled towards natural ratios: (fraction of the samples taken at their
+    # natural ratio at epoch 0, the fraction from epoch ``ramp`` on, ramp), linear between.
+    # None: every sample controlled by outlier_rate.
+    natural_schedule: tuple[float, float, int] | None = None
     npts: tuple[int, int] = (100, 1024)
     # steps between resumable checkpoints
     checkpoint_every: int = bounded(50, COUNT, "checkpoint_every")
@@ -98,6 +102,14 @@ class TrainConfig:
             raise DgclocError("give either init_weights or model overrides: the weights carry "
                               "their own configuration")
         check_fields(self)
+        if self.natural_schedule is not None:
+            schedule = self.natural_schedule
+            if not isinstance(schedule, list | tuple) or len(schedule) != 3:
+                raise DgclocError("natural_schedule must be [start fraction, end fraction, "
+                                  f"ramp epochs], got {schedule!r}")
+            for value in schedule[:2]:
+                check_number("natural_schedule", value, UNIT_INTERVAL)
+            check_number("natural_schedule ramp", schedule[2], COUNT)
         for name, bounds in (("outlier_rate", UNIT_INTERVAL), ("npts", COUNT)):
             pair = getattr(self, name)
             if pair is None and name == "outlier_rate":
@@ -261,10 +273,17 @@ class Trainer:
         order = np.random.default_rng([self.cfg.seed, epoch]).permutation(len(items))
         return [items[k] for k in order]
 
+    def natural_fraction(self, epoch: int) -> float:
+        """The fraction of this epoch's samples taken at their natural outlier ratio."""
+        if self.cfg.natural_schedule is None:
+            return 0.0
+        start, end, ramp = self.cfg.natural_schedule
+        return start + (end - start) * min(1.0, epoch / ramp)
+
     def _load_items(self, refs: Sequence[tuple[int, int]], epoch: int) -> list[dict]:
         out = []
         for d, i in refs:
-            self.train_sets[d].set_epoch(epoch)
+            self.train_sets[d].set_epoch(epoch, self.natural_fraction(epoch))
             item = self.train_sets[d][i]
             if item is not None:
                 out.append(item)
