@@ -188,3 +188,13 @@ def test_natural_ratios_with_the_balanced_loss_do_not_collapse(tmp_path):
     with torch.no_grad():
         out = trainer.model(item["pts2d"], item["color2d"], item["pts3d"], item["color3d"])
     assert len(out["matches"]) > 0
+
+
+def test_snapshots_are_kept_for_checkpoint_selection(tmp_path, caches):
+    trainer = Trainer(config(tmp_path, caches, max_steps=4, val_caches=[], snapshot_every=2))
+    trainer.fit(progress=False)
+    snapshots = sorted((tmp_path / "run" / "snapshots").glob("*.pt"))
+    assert [p.name for p in snapshots] == ["step-000002.pt", "step-000004.pt"]
+    last = load_matcher(snapshots[-1]).state_dict()
+    for name, value in trainer.model.state_dict().items():
+        assert torch.equal(last[name], value), name

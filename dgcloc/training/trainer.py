@@ -85,6 +85,9 @@ class TrainConfig:
     npts: tuple[int, int] = (100, 1024)
     # steps between resumable checkpoints
     checkpoint_every: int = bounded(50, COUNT, "checkpoint_every")
+    # steps between kept weight snapshots (snapshots/step-NNNNNN.pt), the candidates of a
+    # checkpoint selection by localization (pipelines/shipped_model/select_by_localization.py)
+    snapshot_every: int | None = bounded(None, COUNT, "snapshot_every")
     num_threads: int | None = bounded(None, COUNT, "num_threads")
     device: str = "auto"
     # Validation metric that picks best.ckpt: "loss" (lowest, the reference's choice), or
@@ -402,6 +405,10 @@ class Trainer:
                     if self.step % cfg.checkpoint_every == 0:
                         self.save("last.ckpt")
                         self.write_logs()
+                    if cfg.snapshot_every and self.step % cfg.snapshot_every == 0 \
+                            and self.rank == 0:
+                        save_matcher(self.model, self.out / "snapshots" /
+                                     f"step-{self.step:06d}.pt")
                 if self.batch_index >= steps_per_epoch:
                     self.end_epoch()
         self.save("last.ckpt")
