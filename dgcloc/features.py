@@ -36,22 +36,46 @@ from .provenance import Provenance, describe_change, write_h5
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 
 
+DETECTORS = ("sift", "xfeat")
+# The settings of each detector (the others' are not recorded, so they cannot tell two files
+# apart); a SIFT file records no detector name, as files from before XFeat did.
+_SETTINGS = {
+    "sift": ("max_keypoints", "keep_descriptors", "contrast_threshold", "edge_threshold",
+             "sigma"),
+    "xfeat": ("detector", "max_keypoints", "keep_descriptors", "resize_max",
+              "detection_threshold"),
+}
+
+
 @dataclass(frozen=True)
 class ExtractConfig:
+    detector: str = "sift"  # sift (OpenCV) | xfeat (dgcloc[learned], dgcloc/learned.py)
     max_keypoints: int = bounded(1024, COUNT)
     keep_descriptors: bool = True
-    # OpenCV defaults; contrast 0.04 / edge 10 / sigma 1.6 as in Lowe's paper.
+    # SIFT: OpenCV defaults; contrast 0.04 / edge 10 / sigma 1.6 as in Lowe's paper.
     contrast_threshold: float = bounded(0.04, POSITIVE)
     edge_threshold: float = bounded(10.0, POSITIVE)
     sigma: float = bounded(1.6, POSITIVE)
+    # XFeat: longer image side the network sees (keypoints are in full-resolution pixels)
+    # and its heatmap threshold (the authors' default).
+    resize_max: int = bounded(1600, COUNT, "--resize-max")
+    detection_threshold: float = bounded(0.05, POSITIVE)
 
     def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise DgclocError(f"--detector must be one of {', '.join(DETECTORS)}, got "
+                              f"{self.detector!r}")
         check_fields(self)
+
+    def settings(self) -> dict:
+        """What the features depend on, as recorded in features.h5."""
+        return {k: v for k, v in asdict(self).items() if k in _SETTINGS[self.detector]}
 
 
 confs: dict[str, ExtractConfig] = {
     "sift": ExtractConfig(),
     "sift-nodesc": ExtractConfig(keep_descriptors=False),
+    "xfeat": ExtractConfig(detector="xfeat"),
 }
 
 
@@ -148,8 +172,27 @@ def extract_sift(image_rgb: np.ndarray, conf: ExtractConfig) -> Features:
     )
 
 
+def extract_learned(image_rgb: np.ndarray, conf: ExtractConfig) -> Features:
+    """XFeat keypoints in the same layout as SIFT's: lexicographic (x, y) order, RGB at each."""
+    from .learned import extract_xfeat
+
+    xy, scores, desc = extract_xfeat(image_rgb, conf.max_keypoints, conf.resize_max,
+                                     conf.detection_threshold)
+    keep = np.lexsort((xy[:, 1], xy[:, 0]))
+    h, w = image_rgb.shape[:2]
+    return Features(keypoints=xy[keep], scores=scores[keep],
+                    colors=sample_colors(image_rgb, xy[keep]), image_size=(w, h),
+                    descriptors=desc[keep] if conf.keep_descriptors else None)
+
+
+def extract_features(image_rgb: np.ndarray, conf: ExtractConfig) -> Features:
+    if conf.detector == "xfeat":
+        return extract_learned(image_rgb, conf)
+    return extract_sift(image_rgb, conf)
+
+
 def extract_image(path: Path, conf: ExtractConfig) -> Features:
-    features = extract_sift(read_image_rgb(path), conf)
+    features = extract_features(read_image_rgb(path), conf)
     if len(features) == 0:
         raise DgclocError("no keypoints detected in image", path)
     return features
@@ -170,7 +213,8 @@ def list_images(image_dir: Path) -> list[str]:
 def provenance(image_dir: Path, conf: ExtractConfig) -> Provenance:
     """What a features file is made from: the extraction settings and the image root."""
     return Provenance.create(
-        "extract", {"config": asdict(conf), "image_root": Path(image_dir).resolve().as_posix()})
+        "extract", {"config": conf.settings(),
+                    "image_root": Path(image_dir).resolve().as_posix()})
 
 
 def main(
@@ -189,6 +233,10 @@ def main(
     file is updated through a temporary copy, so an error mid-way leaves the old file intact.
     """
     conf = confs[conf] if isinstance(conf, str) else conf
+    if conf.detector != "sift":
+        from .learned import require_xfeat
+
+        require_xfeat()  # a missing extra is said before any file is touched
     image_dir, feature_path = Path(image_dir), Path(feature_path)
     names = list_images(image_dir) if names is None else [check_image_name(n) for n in names]
     if not names:
@@ -222,6 +270,11 @@ def main(
             for name in track(todo, description="extract", disable=not progress):
                 write_features(fd, name, extract_image(image_dir / name, conf))
     return feature_path
+
+
+def detector_of(settings: dict) -> str:
+    """The detector a features file's provenance settings name (older files: SIFT)."""
+    return settings.get("config", {}).get("detector", "sift")
 
 
 def with_max_keypoints(conf: ExtractConfig, max_keypoints: int) -> ExtractConfig:

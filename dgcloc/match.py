@@ -36,6 +36,7 @@ def query_view(name: str, features: Features, camera: Camera) -> QueryView:
         bearings=camera.bearings(features.keypoints),
         colors=features.colors,
         descriptors=features.descriptors,
+        image_size=features.image_size,
     )
 
 
@@ -50,12 +51,14 @@ def database_views(
         index = scene_map.image_index(name)
         keypoint_index, point_index = scene_map.observations(index)
         points_cam = scene_map.cam_from_world(index).transform(scene_map.xyz[point_index])
-        descriptors = None
+        descriptors = keypoints = image_size = None
         if db_features is not None:
             desc = db_features[name].descriptors
             if desc is None:
                 raise DgclocError(f"database image {name!r} has no descriptors in features.h5")
             descriptors = desc[keypoint_index]
+            keypoints = db_features[name].keypoints[keypoint_index]
+            image_size = db_features[name].image_size
         views.append(
             DatabaseView(
                 name=name,
@@ -63,6 +66,8 @@ def database_views(
                 bearings=points_cam[:, :2] / points_cam[:, 2:],
                 colors=scene_map.rgb[point_index],
                 descriptors=descriptors,
+                keypoints=keypoints,
+                image_size=image_size,
             )
         )
     return views
@@ -162,6 +167,7 @@ def main(
     """Match every query in ``queries`` against its top-``topk`` retrieved db images."""
     matcher = matchers.create(matcher) if isinstance(matcher, str) else matcher
     features_prov, scene_map = load_inputs(feature_path, map_path)
+    check_detector(matcher, features_prov.settings, feature_path)
     lists = topk_lists(retrieval, queries, scene_map, topk, pairs_source)
     db_needed = sorted({d for dbs in lists.values() for d in dbs})
     db_features = (
@@ -177,6 +183,19 @@ def main(
             write_query_matches(fd, name, match_query(matcher, name, features, queries[name],
                                                       scene_map, lists[name], db_features))
     return matches_path
+
+
+def check_detector(matcher: Matcher, features_settings: dict, feature_path: Path) -> None:
+    """Refuse a descriptor matcher on another detector's descriptors (RootSIFT of XFeat's, or
+    the reverse, would match garbage without an error)."""
+    from .features import detector_of
+
+    wanted = getattr(matcher, "detector", None)
+    found = detector_of(features_settings)
+    if wanted is not None and wanted != found:
+        raise DgclocError(f"--matcher {matcher.name} matches {wanted} descriptors, but these "
+                          f"features are {found} (extract with --detector {wanted}, or choose "
+                          "a matcher for them)", feature_path)
 
 
 def point_index_by_id(scene_map: SceneMap, point3D_ids: np.ndarray) -> np.ndarray:

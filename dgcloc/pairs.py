@@ -19,7 +19,7 @@ from rich.progress import track
 from scipy.cluster.vq import kmeans2
 
 from .errors import DgclocError
-from .io.features import read_features_many
+from .io.features import features_provenance, read_features_many
 from .io.text import write_pairs
 from .match import load_inputs
 from .options import COUNT, check_number
@@ -62,6 +62,11 @@ def vlad(descriptors: np.ndarray, vocabulary: np.ndarray) -> np.ndarray:
 
 
 def _descriptors(feature_path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """RootSIFT of SIFT descriptors; learned ones (XFeat's, already unit) as they are."""
+    from .features import detector_of
+
+    normalise = rootsift if detector_of(features_provenance(feature_path).settings) == "sift" \
+        else (lambda d: np.asarray(d, np.float32))
     feats = read_features_many(feature_path, names, with_descriptors=True)
     out = {}
     for name, f in feats.items():
@@ -71,7 +76,7 @@ def _descriptors(feature_path: Path, names: Sequence[str]) -> dict[str, np.ndarr
                 "(extract without --no-descriptors, or give --pairs)",
                 feature_path,
             )
-        out[name] = rootsift(f.descriptors)
+        out[name] = normalise(f.descriptors)
     return out
 
 

@@ -61,12 +61,22 @@ class RunConfig:
     # dgcgnn: first adapt the weights to the map's database images for this many minutes
     # (dgcloc.adapt), cached in the work directory under the map's fingerprint.
     adapt_minutes: float | None = bounded(None, POSITIVE, "--adapt-minutes")
+    # Keypoints (features.DETECTORS); None: the matcher's own (xfeat for lighterglue and
+    # xfeat-nn), else sift.
+    detector: str | None = None
 
     def __post_init__(self) -> None:
         check_fields(self)
         if self.adapt_minutes is not None and self.matcher != "dgcgnn":
             raise DgclocError(f"--adapt-minutes adapts DGC-GNN; it cannot be given with "
                               f"--matcher {self.matcher}")
+        needed = matchers.required_detector(self.matcher)
+        if self.detector is None:
+            self.detector = needed or "sift"
+        extract_stage.ExtractConfig(detector=self.detector)  # an unknown one is refused now
+        if needed is not None and needed != self.detector:
+            raise DgclocError(f"--matcher {self.matcher} matches {needed} descriptors; it "
+                              f"cannot be given with --detector {self.detector}")
 
 
 @dataclass
@@ -229,7 +239,7 @@ def run_scene(
     t = time.perf_counter()
     feature_path = workdir / layout.FEATURES
     extract_conf = extract_stage.with_max_keypoints(
-        extract_stage.confs["sift"], conf.max_keypoints
+        extract_stage.confs[conf.detector], conf.max_keypoints
     )
     features_prov = extract_stage.provenance(scene.images, extract_conf)
     fresh = existing_fingerprint(feature_path, "extract") == features_prov.fingerprint

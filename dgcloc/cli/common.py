@@ -28,6 +28,8 @@ MatchThreshold = Annotated[
     float, typer.Option(help="DGC-GNN classifier threshold θ (0.7 suits Cambridge).")
 ]
 Bf16 = Annotated[bool, typer.Option(help="DGC-GNN in bfloat16 autocast (faster on AMX CPUs).")]
+Detector = Annotated[str, typer.Option(
+    help="Keypoints: sift (OpenCV) | xfeat (needs pip install 'dgcloc[learned]').")]
 
 
 def matcher_options(matcher: str, weights, merge, match_threshold, bf16) -> dict:

@@ -16,6 +16,7 @@ from ..model.config import MATCH_THRESHOLD
 from ..verification import DEFAULTS as VERIFY_DEFAULTS
 from .common import (
     Bf16,
+    Detector,
     MatchThreshold,
     Merge,
     OptWorkdir,
@@ -47,14 +48,18 @@ def extract(
     ] = None,
     max_keypoints: Annotated[int, typer.Option(help="Keep the strongest N keypoints.")] = 1024,
     descriptors: Annotated[
-        bool, typer.Option(help="Store SIFT descriptors (retrieval and sift-nn need them).")
+        bool, typer.Option(help="Store descriptors (retrieval and the descriptor matchers "
+                                "need them).")
     ] = True,
     overwrite: Annotated[bool, typer.Option(help="Re-extract images already in the file.")] = False,
+    detector: Detector = "sift",
 ):
-    """SIFT keypoints (OpenCV) with the RGB colour at each, into an hloc features.h5."""
+    """Keypoints (SIFT, or XFeat with dgcloc[learned]) with the RGB colour at each, into an
+    hloc features.h5."""
     from .. import features
 
-    conf = features.ExtractConfig(max_keypoints=max_keypoints, keep_descriptors=descriptors)
+    conf = features.ExtractConfig(detector=detector, max_keypoints=max_keypoints,
+                                  keep_descriptors=descriptors)
     path = output(output_path, workdir, layout.FEATURES)
     if images is None:
         images = layout.image_root_of(path)
@@ -320,6 +325,11 @@ def localize(
         typer.Option(help="dgcgnn, whole run: first adapt the weights to the map's database "
                           "images for this many minutes (`dgcloc adapt`; cached in --workdir)."),
     ] = None,
+    detector: Annotated[
+        str | None,
+        typer.Option(help="Whole run: sift | xfeat (dgcloc[learned]); default: the matcher's "
+                          "(xfeat for lighterglue and xfeat-nn), else sift."),
+    ] = None,
 ):
     """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run.
 
@@ -353,6 +363,9 @@ def localize(
         if adapt_minutes is not None:
             raise DgclocError("--adapt-minutes is for a whole run on your own scene (--images "
                               "and --sfm); adapt a benchmark scene's map with `dgcloc adapt`")
+        if detector is not None:
+            raise DgclocError("--detector is for a whole run on your own scene (--images and "
+                              "--sfm); the dataset routes extract SIFT")
         _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk,
                           overrides, verify_conf())
         return
@@ -360,7 +373,8 @@ def localize(
     if workdir is None:
         raise DgclocError("give --workdir")
     whole_run = [name for name, value in (("--images", images), ("--sfm", sfm),
-                                          ("--holdout", holdout), ("--pairs", pairs_path))
+                                          ("--holdout", holdout), ("--pairs", pairs_path),
+                                          ("--detector", detector))
                  if value]
     if matches is None and not whole_run:
         matches = layout.newest(workdir, layout.MATCHES_GLOB)
@@ -390,7 +404,7 @@ def localize(
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
               RunConfig(matcher=matcher, topk=topk or 10, pnp=pnp, units=units,
                         matcher_options=options, verify=verify_conf(),
-                        adapt_minutes=adapt_minutes),
+                        adapt_minutes=adapt_minutes, detector=detector),
               console=console)
     console.print(f"{localized(out.results)} → {out.poses}")
     console.print(f"report: {out.report}")

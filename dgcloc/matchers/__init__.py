@@ -14,7 +14,8 @@ from .base import DatabaseView, Matcher, Matches2D3D, QueryView, merge_matches
 
 _REGISTRY: dict[str, Callable[..., Matcher]] = {}
 # Built-in matcher name -> the module that registers it.
-_BUILTIN = {"sift-nn": "dgcloc.matchers.sift_nn", "dgcgnn": "dgcloc.matchers.dgcgnn"}
+_BUILTIN = {"sift-nn": "dgcloc.matchers.sift_nn", "dgcgnn": "dgcloc.matchers.dgcgnn",
+            "xfeat-nn": "dgcloc.matchers.xfeat", "lighterglue": "dgcloc.matchers.xfeat"}
 
 
 def register(name: str):
@@ -29,14 +30,24 @@ def available() -> list[str]:
     return sorted(set(_REGISTRY) | set(_BUILTIN))
 
 
-def create(name: str, **options) -> Matcher:
+def _factory(name: str) -> Callable[..., Matcher]:
     from ..errors import DgclocError
 
     if name not in _REGISTRY and name in _BUILTIN:
         importlib.import_module(_BUILTIN[name])
     if name not in _REGISTRY:
         raise DgclocError(f"unknown matcher {name!r}; available: {', '.join(available())}")
-    return _REGISTRY[name](**options)
+    return _REGISTRY[name]
+
+
+def create(name: str, **options) -> Matcher:
+    return _factory(name)(**options)
+
+
+def required_detector(name: str) -> str | None:
+    """The keypoint detector whose descriptors the matcher needs (its ``detector``
+    attribute); None: any keypoints (DGC-GNN)."""
+    return getattr(_factory(name), "detector", None)
 
 
 __all__ = [
@@ -48,4 +59,5 @@ __all__ = [
     "create",
     "merge_matches",
     "register",
+    "required_detector",
 ]

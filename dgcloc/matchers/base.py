@@ -17,7 +17,8 @@ class QueryView:
     keypoints: np.ndarray  # (N, 2) pixels, hloc convention
     bearings: np.ndarray  # (N, 2) undistorted normalised coordinates
     colors: np.ndarray  # (N, 3) uint8 RGB
-    descriptors: np.ndarray | None  # (N, 128)
+    descriptors: np.ndarray | None  # (N, D): SIFT 128, XFeat 64
+    image_size: tuple[int, int] | None = None  # (width, height)
 
 
 @dataclass
@@ -28,7 +29,11 @@ class DatabaseView:
     point_index: np.ndarray  # (K,) index into the map's points
     bearings: np.ndarray  # (K, 2) points in *this* db camera's frame, (x/z, y/z)
     colors: np.ndarray  # (K, 3) uint8 RGB of the 3D points
-    descriptors: np.ndarray | None  # (K, 128) descriptors of the db keypoints carrying them
+    descriptors: np.ndarray | None  # (K, D) descriptors of the db keypoints carrying them
+    # With descriptors (matchers that need the db features): those keypoints in pixels and
+    # the db image's (width, height), for matchers that also use positions (LighterGlue).
+    keypoints: np.ndarray | None = None
+    image_size: tuple[int, int] | None = None
 
 
 @dataclass

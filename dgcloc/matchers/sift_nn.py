@@ -47,9 +47,11 @@ def match_descriptors(
     return i, nn[i], sim[i, nn[i]].astype(np.float32)
 
 
+@register("sift-nn")
 class SiftNNMatcher:
     name = "sift-nn"
     needs_descriptors = True
+    detector = "sift"  # RootSIFT: other descriptors are refused (match.check_detector)
 
     def __init__(self, ratio_threshold: float = 0.8, mutual: bool = True):
         self.conf = SiftNNConfig(ratio_threshold, mutual)
@@ -63,8 +65,3 @@ class SiftNNMatcher:
             i, j, score = match_descriptors(query.descriptors, db.descriptors, self.conf)
             per_image.append(Matches2D3D(i, db.point_index[j], score))
         return merge_matches(per_image)
-
-
-@register("sift-nn")
-def _create(**options) -> SiftNNMatcher:
-    return SiftNNMatcher(**options)
