@@ -153,7 +153,7 @@ def retriangulate(rec: pycolmap.Reconstruction, feature_path: Path, detector: st
     if n_tracks == 0:
         raise DgclocError("re-triangulation: no consistent track", feature_path)
     kp = nodes - offsets[node_image]
-    obs_bearings = bearings_of(bearings, names, node_image, kp)
+    obs_bearings = gather([bearings[n] for n in names], node_image, kp)
     rotations = np.stack([p.rotation for p in poses])[node_image]
     translations = np.stack([p.translation for p in poses])[node_image]
     xyz = triangulate_tracks(obs_bearings, track_id, rotations, translations, n_tracks)
@@ -161,13 +161,14 @@ def retriangulate(rec: pycolmap.Reconstruction, feature_path: Path, detector: st
     return _write_model(images, rec, feats, xyz, good, track_id, node_image, kp, output)
 
 
-def bearings_of(bearings: Mapping[str, np.ndarray], names: Sequence[str],
-                node_image: np.ndarray, kp: np.ndarray) -> np.ndarray:
-    """The bearings of observations (image index, keypoint index), one gather per image."""
-    out = np.zeros((len(kp), 2))
-    for i, name in enumerate(names):
+def gather(per_image: Sequence[np.ndarray], node_image: np.ndarray, kp: np.ndarray
+           ) -> np.ndarray:
+    """Rows ``per_image[i][k]`` of the observations (image i, keypoint k), one gather per
+    image."""
+    out = np.zeros((len(kp), *per_image[0].shape[1:]), per_image[0].dtype)
+    for i, rows in enumerate(per_image):
         mine = node_image == i
-        out[mine] = bearings[name][kp[mine]]
+        out[mine] = rows[kp[mine]]
     return out
 
 
@@ -259,15 +260,18 @@ def _write_model(images, rec: pycolmap.Reconstruction, feats: Mapping[str, Featu
     keep = good[track_id]
     order = np.argsort(track_id[keep], kind="stable")
     tid, img, k = track_id[keep][order], node_image[keep][order], kp[keep][order]
+    colors = gather([feats[im.name].colors.astype(np.float64) for im in images], img, k)
+    color_sum = np.zeros((len(xyz), 3))
+    np.add.at(color_sum, tid, colors)
+    color = np.round(color_sum / np.maximum(np.bincount(tid, minlength=len(xyz)), 1)[:, None])
+    image_ids = np.array([im.image_id for im in images])[img]
     starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
     ends = np.r_[starts[1:], len(tid)]
-    for start, end in zip(starts, ends, strict=True):
-        elements = [pycolmap.TrackElement(images[i].image_id, int(j))
-                    for i, j in zip(img[start:end], k[start:end], strict=True)]
-        color = np.mean([feats[images[i].name].colors[j] for i, j in
-                         zip(img[start:end], k[start:end], strict=True)], axis=0)
+    for start, end in zip(starts, ends, strict=True):  # pycolmap takes one point at a time
+        elements = [pycolmap.TrackElement(int(i), int(j))
+                    for i, j in zip(image_ids[start:end], k[start:end], strict=True)]
         model.add_point3D(xyz[tid[start]], pycolmap.Track(elements),
-                          np.round(color).astype(np.uint8))
+                          color[tid[start]].astype(np.uint8))
     if model.num_points3D() == 0:
         raise DgclocError("re-triangulation: no track passed the reprojection and angle tests")
     output = Path(output)
