@@ -34,7 +34,7 @@ from .errors import DgclocError
 from .evaluation import DEFAULT_THRESHOLDS, check_gt_coverage, evaluate_poses
 from .geometry import Camera, Rigid3d
 from .io.atomic import write_text_atomic
-from .io.features import features_provenance, list_h5_names
+from .io.features import list_h5_names
 from .io.text import read_pairs, read_poses, read_query_list, write_poses, write_query_list
 from .localize import localize_all, write_pose_outputs
 from .log import logger
@@ -207,16 +207,8 @@ def run(
             "--holdout to localize model images honestly")
 
     def build(feature_path: Path) -> SceneMap:
-        detector = extract_stage.detector_of(features_provenance(feature_path).settings)
-        if detector == "sift":
-            smap = scene_map.build_map(model, feature_path, holdout, progress)
-        else:  # the model's points sit on COLMAP's SIFT: re-triangulate on these keypoints
-            from .retriangulate import retriangulate_model
-
-            retriangulated = retriangulate_model(
-                model, feature_path, detector, holdout,
-                Path(feature_path).parent / f"model-{detector}", progress=progress)
-            smap = scene_map.build_map(retriangulated, feature_path, (), progress)
+        smap = scene_map.map_of_model(model, feature_path, holdout, Path(feature_path).parent,
+                                      progress)
         scene_map.check_not_empty(smap, sfm, holdout)
         return smap
 

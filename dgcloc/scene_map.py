@@ -393,6 +393,25 @@ def build_map(
     return scene_map
 
 
+def map_of_model(rec: pycolmap.Reconstruction, feature_path: Path, exclude: Iterable[str],
+                 work_dir: Path, progress: bool = True,
+                 max_align_px: float | None = None) -> SceneMap:
+    """The map of a model on these features. SIFT keypoints are tied to the model's own points
+    (COLMAP's SIFT); for other keypoints (XFeat) the model is first re-triangulated on them
+    (:mod:`dgcloc.retriangulate`, written to ``work_dir/model-<detector>``), since only a
+    fifth of its observations would find a keypoint to tie to."""
+    from .features import detector_of
+
+    detector = detector_of(features_provenance(feature_path).settings)
+    if detector == "sift":
+        return build_map(rec, feature_path, exclude, progress, max_align_px)
+    from .retriangulate import retriangulate_model
+
+    retriangulated = retriangulate_model(rec, feature_path, detector, sorted(set(exclude)),
+                                         Path(work_dir) / f"model-{detector}", progress=progress)
+    return build_map(retriangulated, feature_path, (), progress, max_align_px)
+
+
 def model_digest(model_dir: Path) -> str:
     """Content digest of a COLMAP model's files (cameras, images, points3D; binary or text)."""
     model_dir = Path(model_dir)
@@ -422,7 +441,8 @@ def main(
         check_number("--max-align-px", max_align_px, POSITIVE)
     rec = read_model(model_dir)
     features = features_provenance(feature_path)
-    scene_map = build_map(rec, feature_path, exclude, progress, max_align_px)
+    scene_map = map_of_model(rec, feature_path, exclude, Path(map_path).parent, progress,
+                             max_align_px)
     check_not_empty(scene_map, model_dir, exclude)
     scene_map.provenance = Provenance.create(
         "map", map_settings(model_dir, exclude, max_align_px), {"features": features.fingerprint})
