@@ -212,23 +212,44 @@ class RunRecord:
     queries: list[QueryRecord] = field(default_factory=list)
 
 
+def label_parts(label: str) -> tuple[str, str]:
+    """(matcher, detector) of a run label: ``dgcgnn``, ``dgcgnn@xfeat`` (DGC-GNN on XFeat
+    keypoints), ``dgcgnn+adapt5min`` (adapted weights), ``lighterglue`` (its own detector)."""
+    base, _, detector = label.split("+")[0].partition("@")
+    return base, detector or matchers.required_detector(base) or "sift"
+
+
 def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
               solvers: Sequence[str], matcher_options: dict | None = None,
               progress: bool = True) -> list[RunRecord]:
-    """Every matcher × solver on one prepared scene; verification is recorded, not applied."""
+    """Every matcher × solver on one prepared scene; verification is recorded, not applied.
+    Each detector has its own features, map (re-triangulated for learned keypoints) and
+    retrieval; SIFT's files keep their names."""
     out = Path(out)
-    feature_path, map_path = out / "features.h5", out / "map.h5"
     wanted = sorted(set(prepared.db_names) | set(prepared.queries))
-    extract_stage.main(prepared.images, feature_path, wanted, "sift", progress=progress)
-    smap = scene_map.main(prepared.db_model, feature_path, map_path, progress=progress)
-    pairs_path = out / "pairs-query.txt"
     topk = min(TOPK, len(prepared.db_names))
-    retrieval = retrieval_pairs(feature_path, list(prepared.queries), smap.image_names, topk)
-    write_pairs(pairs_path, retrieval)
+    stages: dict[str, tuple[Path, scene_map.SceneMap, Path]] = {}
+
+    def inputs(detector: str) -> tuple[Path, scene_map.SceneMap, Path]:
+        if detector not in stages:
+            suffix = "" if detector == "sift" else f"-{detector}"
+            feature_path = out / f"features{suffix}.h5"
+            extract_stage.main(prepared.images, feature_path, wanted, detector,
+                               progress=progress)
+            smap = scene_map.main(prepared.db_model, feature_path, out / f"map{suffix}.h5",
+                                  progress=progress)
+            pairs_path = out / f"pairs-query{suffix}.txt"
+            write_pairs(pairs_path, retrieval_pairs(feature_path, list(prepared.queries),
+                                                    smap.image_names, topk))
+            stages[detector] = (feature_path, smap, pairs_path)
+        return stages[detector]
+
     records = []
     for name in matcher_names:
         # "dgcgnn+adapt5min": the dgcgnn matcher with that label's options (adapted weights)
-        matcher = matchers.create(name.split("+")[0], **(matcher_options or {}).get(name, {}))
+        base, detector = label_parts(name)
+        feature_path, smap, pairs_path = inputs(detector)
+        matcher = matchers.create(base, **(matcher_options or {}).get(name, {}))
         matches_path = out / f"matches-{name}.h5"
         lists = match_stage.topk_lists(read_pairs(pairs_path), prepared.queries, smap, topk)
         expected = match_stage.provenance(features_provenance(feature_path), smap, lists,
@@ -391,6 +412,13 @@ def main(
     ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
     from .benchmark_report import write_report
+
+    for name in matcher_names:  # unknown matchers, detectors and mismatches: refused now
+        base, detector = label_parts(name)
+        extract_stage.ExtractConfig(detector=detector)
+        needed = matchers.required_detector(base)
+        if needed is not None and needed != detector:
+            raise DgclocError(f"{name}: {base} matches {needed} descriptors, not {detector}'s")
 
     console = console or Console()
     for solver in solvers:

@@ -1,6 +1,7 @@
 """The localization benchmark: scene protocol, scoring, and an end-to-end run on real photos."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,3 +119,14 @@ def test_adaptation_table_counts_scenes_and_the_largest_loss():
     assert "| mean recall over scenes | 25 % | 50 % |" in every
     assert "| largest loss of one scene (queries) | – | 1 |" in every
     assert adaptation_table([records[0]]) == ""
+
+
+def test_run_labels_name_matcher_and_detector():
+    assert benchmark.label_parts("dgcgnn") == ("dgcgnn", "sift")
+    assert benchmark.label_parts("dgcgnn@xfeat") == ("dgcgnn", "xfeat")
+    assert benchmark.label_parts("dgcgnn+adapt5min") == ("dgcgnn", "sift")
+    assert benchmark.label_parts("lighterglue") == ("lighterglue", "xfeat")
+    with pytest.raises(DgclocError, match="sift-nn matches sift descriptors, not xfeat"):
+        benchmark.main(Path("nowhere"), Path("out"), matcher_names=["sift-nn@xfeat"])
+    with pytest.raises(DgclocError, match="--detector must be one of"):
+        benchmark.main(Path("nowhere"), Path("out"), matcher_names=["dgcgnn@orb"])

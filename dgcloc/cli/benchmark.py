@@ -96,7 +96,9 @@ def localization(
     ] = None,
     split: Annotated[str, typer.Option(help="validation | evaluation | all.")] = "all",
     matcher: Annotated[
-        list[str] | None, typer.Option(help="Matchers (default: sift-nn and dgcgnn).")
+        list[str] | None,
+        typer.Option(help="Matchers (default: sift-nn and dgcgnn); lighterglue and xfeat-nn "
+                          "run on XFeat; dgcgnn@xfeat is DGC-GNN on XFeat keypoints."),
     ] = None,
     solver: Annotated[
         list[str] | None, typer.Option(help="PnP solvers (default: opencv and pycolmap).")
