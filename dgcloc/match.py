@@ -196,6 +196,10 @@ def check_detector(matcher: Matcher, features_settings: dict, feature_path: Path
         raise DgclocError(f"--matcher {matcher.name} matches {wanted} descriptors, but these "
                           f"features are {found} (extract with --detector {wanted}, or choose "
                           "a matcher for them)", feature_path)
+    trained = getattr(matcher, "trained_detector", None)
+    if trained is not None and trained != found:
+        logger.warning(f"{matcher.name}: these weights were trained on {trained} keypoints, the "
+                       f"features are {found}: a zero-shot transfer (docs/model_card.md)")
 
 
 def point_index_by_id(scene_map: SceneMap, point3D_ids: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Learned features (dgcloc[learned]): XFeat extraction on real photos, the descriptor
 matchers on XFeat, the missing-extra error and the detector checks."""
 
+import logging
 import sys
 
 import numpy as np
@@ -69,7 +70,7 @@ def test_learned_matchers_find_matches_between_real_photos(xfeat_file, photos):
         assert matchers.required_detector(name) == "xfeat"
 
 
-def test_detector_mismatch_is_refused(xfeat_file, tmp_path):
+def test_detector_mismatch_is_refused(xfeat_file, caplog):
     from dgcloc.match import check_detector
     from dgcloc.pipeline import RunConfig
 
@@ -81,7 +82,10 @@ def test_detector_mismatch_is_refused(xfeat_file, tmp_path):
     with pytest.raises(DgclocError, match="matches xfeat descriptors, but these features are "
                                           "sift"):
         check_detector(matchers.create("xfeat-nn"), sift, xfeat_file)
-    check_detector(matchers.create("dgcgnn"), xfeat, xfeat_file)  # keypoints of any detector
+    # DGC-GNN takes keypoints of any detector; the shipped weights say they were trained on SIFT
+    with caplog.at_level(logging.WARNING, logger="dgcloc"):
+        check_detector(matchers.create("dgcgnn"), xfeat, xfeat_file)
+    assert "trained on sift keypoints, the features are xfeat" in caplog.text
     assert RunConfig(matcher="lighterglue").detector == "xfeat"
     assert RunConfig(matcher="sift-nn").detector == "sift"
     with pytest.raises(DgclocError, match="cannot be given with --detector sift"):

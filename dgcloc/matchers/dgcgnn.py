@@ -77,6 +77,16 @@ class DGCGNNMatcher:
         self.model = load_matcher(self.conf.weights)
         self.adaptation = read_adaptation(self.conf.weights_path)
 
+    @property
+    def trained_detector(self) -> str | None:
+        """The keypoints the weights were trained on, where known: the shipped ones and their
+        adaptations are SIFT's (docs/model_card.md); other files do not say."""
+        from .. import DEFAULT_WEIGHTS
+
+        if self.conf.weights_path == DEFAULT_WEIGHTS or self.adaptation is not None:
+            return "sift"
+        return None
+
     def describe(self) -> dict:
         """Settings and the weights' content digest (not their path, which may move)."""
         settings = {k: v for k, v in asdict(self.conf).items() if k != "weights"}
