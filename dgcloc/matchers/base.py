@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -63,6 +63,12 @@ def describe_matcher(matcher: Matcher) -> dict:
     """Name and settings (``describe()`` where the matcher has one), for provenance records."""
     describe = getattr(matcher, "describe", None)
     return describe() if callable(describe) else {"name": matcher.name}
+
+
+def match_each(query: QueryView, database: Sequence[DatabaseView],
+               match_pair: Callable[[QueryView, DatabaseView], Matches2D3D]) -> Matches2D3D:
+    """Pairwise matching, as hloc's: each retrieved db image on its own, merged per query."""
+    return merge_matches([match_pair(query, db) for db in database])
 
 
 def merge_matches(per_image: Sequence[Matches2D3D]) -> Matches2D3D:

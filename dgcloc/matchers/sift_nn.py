@@ -14,7 +14,7 @@ import numpy as np
 from ..options import Bounds, bounded, check_fields
 from ..pairs import rootsift
 from . import register
-from .base import DatabaseView, Matches2D3D, QueryView, merge_matches
+from .base import DatabaseView, Matches2D3D, QueryView, match_each
 
 
 @dataclass(frozen=True)
@@ -59,9 +59,9 @@ class SiftNNMatcher:
     def describe(self) -> dict:
         return {"name": self.name, **asdict(self.conf)}
 
+    def _pair(self, query: QueryView, db: DatabaseView) -> Matches2D3D:
+        i, j, score = match_descriptors(query.descriptors, db.descriptors, self.conf)
+        return Matches2D3D(i, db.point_index[j], score)
+
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
-        per_image = []
-        for db in database:
-            i, j, score = match_descriptors(query.descriptors, db.descriptors, self.conf)
-            per_image.append(Matches2D3D(i, db.point_index[j], score))
-        return merge_matches(per_image)
+        return match_each(query, database, self._pair)

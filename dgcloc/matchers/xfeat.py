@@ -16,7 +16,7 @@ import numpy as np
 from ..learned import require_xfeat
 from ..options import UNIT_INTERVAL, Bounds, bounded, check_fields
 from . import register
-from .base import DatabaseView, Matches2D3D, QueryView, merge_matches
+from .base import DatabaseView, Matches2D3D, QueryView, match_each
 
 
 @dataclass(frozen=True)
@@ -54,13 +54,12 @@ class XFeatNNMatcher:
     def describe(self) -> dict:
         return {"name": self.name, **asdict(self.conf)}
 
+    def _pair(self, query: QueryView, db: DatabaseView) -> Matches2D3D:
+        i, j, score = mutual_nearest(query.descriptors, db.descriptors, self.conf.min_similarity)
+        return Matches2D3D(i, db.point_index[j], score)
+
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
-        per_image = []
-        for db in database:
-            i, j, score = mutual_nearest(query.descriptors, db.descriptors,
-                                         self.conf.min_similarity)
-            per_image.append(Matches2D3D(i, db.point_index[j], score))
-        return merge_matches(per_image)
+        return match_each(query, database, self._pair)
 
 
 @dataclass(frozen=True)
@@ -107,4 +106,4 @@ class LighterGlueMatcher:
         return Matches2D3D(pairs[:, 0], db.point_index[pairs[:, 1]], scores)
 
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
-        return merge_matches([self._pair(query, db) for db in database])
+        return match_each(query, database, self._pair)
