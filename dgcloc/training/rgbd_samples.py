@@ -46,7 +46,13 @@ from ..errors import DgclocError
 from ..features import ExtractConfig, extract_sift, read_image_rgb
 from ..io.features import Features
 from .pair_selection import PairSelection
-from .samples import MatchingSample, bearings_in_frame, ground_truth_pairs, maybe_control_outliers
+from .samples import (
+    MatchingSample,
+    bearings_in_frame,
+    config_record,
+    ground_truth_pairs,
+    maybe_control_outliers,
+)
 from .sfm_samples import TRAIN_EXTRACT
 
 
@@ -216,7 +222,7 @@ class RgbdSource:
         folders = sorted({f.color_path.parent.resolve().as_posix() for f in self.frames})
         calibrations = [asdict(c) for c in dict.fromkeys(f.calibration for f in self.frames)]
         return {"kind": "rgbd", "name": self.name, "frames": len(self.frames),
-                "folders": folders, "pairs": len(self.pairs), "config": asdict(self.config),
+                "folders": folders, "pairs": len(self.pairs), "config": config_record(self.config),
                 "calibrations": calibrations}
 
     def features(self, i: int) -> Features:

@@ -10,7 +10,7 @@ control (spec §1.7) and the classifier labels (spec §3.1) are computed on it, 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -229,6 +229,16 @@ def control_outliers(
     idx2 = np.concatenate([inl[:, 1], rng.choice(out2, n_o2, replace=False)])
     idx3 = np.concatenate([inl[:, 0], rng.choice(out3, n_o3, replace=False)])
     return sample.subset(idx2[rng.permutation(len(idx2))], idx3[rng.permutation(len(idx3))])
+
+
+def config_record(config) -> dict:
+    """A sample source's configuration as its caches record it: the extraction by the settings
+    features files record (``ExtractConfig.settings``), so that options of other detectors do
+    not change the record of a SIFT source."""
+    record = asdict(config)
+    if getattr(config, "extract", None) is not None:
+        record["extract"] = config.extract.settings()
+    return record
 
 
 def item_rng(seed: int, *keys: int) -> np.random.Generator:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import zipfile
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ from .pair_selection import PairSelection
 from .samples import (
     MatchingSample,
     bearings_in_frame,
+    config_record,
     ground_truth_pairs,
     maybe_control_outliers,
 )
@@ -260,7 +261,7 @@ class SfmSource:
     def describe(self) -> dict:
         """What the samples depend on (stored in caches to refuse mixing sources)."""
         return {"kind": "sfm", "scenes": [[s.name, s.origin] for s in self.scenes],
-                "config": asdict(self.config)}
+                "config": config_record(self.config)}
 
     def view_features(self, scene_index: int, view_index: int) -> tuple[Features, Camera]:
         """SIFT keypoints and colours of a view (computed once), and its camera."""

@@ -15,7 +15,7 @@ Everything draws from one generator seeded by (seed, index): same seed → ident
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -27,6 +27,7 @@ from ..geometry import Camera, Rigid3d
 from .samples import (
     MatchingSample,
     bearings_in_frame,
+    config_record,
     item_rng,
     maybe_control_outliers,
     pairs_from_bearings,
@@ -483,9 +484,7 @@ class SyntheticSource:
         self.bank, self.config = textures, config or SyntheticConfig()
 
     def describe(self) -> dict:
-        config = asdict(self.config)
-        config["extract"] = asdict(self.config.extract)
-        return {"kind": "synthetic", "config": config,
+        return {"kind": "synthetic", "config": config_record(self.config),
                 "textures": [p.as_posix() for p in self.bank.paths],
                 "texture_max_side": self.bank.max_side}
 
