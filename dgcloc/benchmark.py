@@ -46,7 +46,7 @@ from .log import logger
 from .options import POSITIVE, Bounds, check_number
 from .pairs import retrieval_pairs
 from .pnp import PnPConfig, confs
-from .provenance import existing_fingerprint, fingerprint
+from .provenance import Provenance, existing_fingerprint, fingerprint
 from .verification import Verification, VerifyConfig
 
 Split = Literal["validation", "evaluation"]
@@ -236,8 +236,15 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
             feature_path = out / f"features{suffix}.h5"
             extract_stage.main(prepared.images, feature_path, wanted, detector,
                                progress=progress)
-            smap = scene_map.main(prepared.db_model, feature_path, out / f"map{suffix}.h5",
-                                  progress=progress)
+            map_path = out / f"map{suffix}.h5"
+            expected = Provenance.create(
+                "map", scene_map.map_settings(prepared.db_model),
+                {"features": features_provenance(feature_path).fingerprint})
+            if existing_fingerprint(map_path, "map") == expected.fingerprint:
+                smap = scene_map.SceneMap.load(map_path)  # re-triangulation is not redone
+            else:
+                smap = scene_map.main(prepared.db_model, feature_path, map_path,
+                                      progress=progress)
             pairs_path = out / f"pairs-query{suffix}.txt"
             write_pairs(pairs_path, retrieval_pairs(feature_path, list(prepared.queries),
                                                     smap.image_names, topk))
