@@ -249,12 +249,15 @@ def write_record(record: AdaptRecord, history: list[dict], output: Path, run_dir
     curve = run_dir / "curves.png"
     if curve.exists():
         shutil.copyfile(curve, output.with_suffix(".png"))
-    rows = [("start weights", f"`{record.start_weights}`"), ("database images", record.images),
-            ("samples", record.samples), ("steps", record.steps),
+    budget = ", ".join(f"{v:g} {k}" for k, v in record.budget.items())
+    rows = [("start weights", f"`{record.start_weights}`"), ("budget", budget),
+            ("database images", record.images), ("samples", record.samples),
+            ("steps", record.steps),
             ("training time", f"{record.train_minutes:.2f} min"),
             ("last loss", "–" if record.final_loss is None else f"{record.final_loss:.4f}"),
             ("held out", ", ".join(record.holdout) or "none")]
-    rows += [(k, f"`{v}`") for k, v in record.config.items() if k != "weights"]
+    rows += [(k, f"`{v}`") for k, v in record.config.items()
+             if k not in ("weights", "minutes", "steps")]  # the budget row says them
     table = "\n".join(f"| {k} | {v} |" for k, v in rows)
     write_text_atomic(output.with_suffix(".md"), (
         f"# Scene adaptation: {output.name}\n\n| | |\n|---|---|\n{table}\n\n"
