@@ -54,11 +54,14 @@ class VerifyConfig:
 # scenes (pipelines/localization_benchmark/tune_verification.py). With the LO-RANSAC refinement
 # of docs/localization_benchmark.md, DGC-GNN's wrong poses there all have < 60 inliers, so the
 # coverage and rival tests add nothing; SIFT accepted no wrong pose there at all, so its rule is
-# the grid's loosest: PnP's own four inliers.
+# the grid's loosest: PnP's own four inliers. Weights adapted to the map (dgcloc adapt) give
+# their wrong poses more inliers (up to 65 on the validation scenes), so inlier counts do not
+# separate them; a rival pose with more than 0.4 of the inliers does (every wrong one there
+# has a rival ratio of 0.48 or more; docs/model_card.md "Scene adaptation").
 DEFAULTS: dict[str, VerifyConfig] = {
     "dgcgnn": VerifyConfig(min_inliers=60, min_coverage=0.0, max_rival_ratio=1.0),
     "sift-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=1.0),
-    "dgcgnn+adapt": VerifyConfig(),
+    "dgcgnn+adapt": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=0.4),
 }
 
 

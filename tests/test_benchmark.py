@@ -94,6 +94,10 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
         assert best.verification["num_inliers"] > 20
     run = tmp_path / "runs" / "et" / "fold0"
     assert (run / "features-xfeat.h5").exists() and (run / "model-xfeat").is_dir()
+    made = (run / "map-xfeat.h5").stat().st_mtime_ns
+    benchmark.main(shared, tmp_path, ["et"], matcher_names=["lighterglue"], solvers=["opencv"],
+                   folds=1, progress=False)
+    assert (run / "map-xfeat.h5").stat().st_mtime_ns == made  # reused, not re-triangulated
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert {s["output"] for s in summary} == {"verified (default)", "every pose"}
 
