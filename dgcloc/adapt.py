@@ -53,7 +53,8 @@ class AdaptConfig:
     weights: Path | None = None  # start from these; None: the shipped weights
     minutes: float | None = bounded(8.0, POSITIVE, "--minutes")
     steps: int | None = bounded(None, COUNT, "--steps")  # given: the budget is in steps
-    lr: float = bounded(1e-4, POSITIVE, "--lr")
+    # chosen on the validation scenes (docs/model_card.md): 3e-4 beat 1e-4 by one query
+    lr: float = bounded(3e-4, POSITIVE, "--lr")
     batch_size: int = bounded(8, COUNT, "--batch-size")
     # drawn per sample and epoch (spec §1.7); None: natural ratios, the pairs as they are
     outlier_rate: tuple[float, float] | None = (0.5, 1.0)

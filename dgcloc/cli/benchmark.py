@@ -119,6 +119,10 @@ def localization(
         typer.Option(help="As --adapt-minutes with a budget of optimiser steps "
                           "(dgcgnn+adapt<N>steps): the same weights however busy the machine."),
     ] = None,
+    adapt_lr: Annotated[
+        float | None,
+        typer.Option(help="Learning rate of those adaptations (default: dgcloc adapt's)."),
+    ] = None,
 ):
     """Localize held-out photos of real captures against maps re-triangulated without them."""
     from .. import benchmark
@@ -128,6 +132,7 @@ def localization(
     md = benchmark.main(shared or layout.shared_folder(), output, scene or (), split,
                         matcher or ("sift-nn", "dgcgnn"), solver or ("opencv", "pycolmap"),
                         options, folds, console=console, adapt_minutes=adapt_minutes or (),
-                        adapt_recipe=AdaptConfig(weights=weights),
+                        adapt_recipe=AdaptConfig(weights=weights, **(
+                            {} if adapt_lr is None else {"lr": adapt_lr})),
                         adapt_steps=adapt_steps or ())
     console.print(f"benchmark: {md}")
