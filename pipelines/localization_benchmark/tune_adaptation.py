@@ -4,7 +4,7 @@
     python pipelines/localization_benchmark/tune_adaptation.py table
 
 ``run`` adapts the shipped weights to every validation fold map with each recipe of
-:data:`RECIPES` (one change at a time from ``base``, the AdaptConfig defaults) for a budget of
+:data:`RECIPES` (one change at a time from ``base``, the issue's first try) for a budget of
 optimiser *steps* — the same weights whether or not the machine is busy, so two recipes may run
 side by side with ``--threads 1`` — and localizes the fold's queries with the adapted and the
 zero-shot weights (``dgcloc benchmark localization --split validation --adapt-steps N``). The
@@ -30,7 +30,10 @@ from dgcloc.benchmark import THRESHOLDS, accepted, load_records, merge_folds, wi
 from dgcloc.verification import default_for
 
 LATER_LAYERS = ("transport_cost", "pos_encoder", "color_encoder", "global_graph", "init_layers")
-RECIPES: dict[str, dict] = {
+# The first try, written out (AdaptConfig's defaults are the recipe this tuning chose).
+BASE = {"loss": "balanced", "lr": 1e-4, "batch_size": 8, "outlier_rate": (0.5, 1.0),
+        "freeze": (), "pairs_per_image": 3}
+RECIPES: dict[str, dict] = {name: {**BASE, **change} for name, change in {
     "base": {},
     "reference-loss": {"loss": "reference"},
     "lr-3e-4": {"lr": 3e-4},
@@ -38,7 +41,7 @@ RECIPES: dict[str, dict] = {
     "outliers-0-1": {"outlier_rate": (0.0, 1.0)},
     "natural": {"outlier_rate": None},  # the pairs as they are, as localization sees them
     "pairs-1": {"pairs_per_image": 1},
-}
+}.items()}
 
 
 def run(output: Path, recipes: list[str], steps: int, folds: int, threads: int | None,
