@@ -87,16 +87,16 @@ def triangulate_tracks(bearings: np.ndarray, track_id: np.ndarray, rotations: np
     return homogeneous[:, :3] / np.where(np.abs(w) < 1e-12, 1e-12, w)
 
 
-def pair_matches(matcher, fa: Features, fb: Features, camera_a: Camera, camera_b: Camera
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def pair_matches(matcher, fa: Features, fb: Features, bearings_a: np.ndarray,
+                 bearings_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Keypoint indices (i in a, j in b) matched by a 2D-3D matcher used 2D-2D: b's keypoints
-    stand in for its points (point index = keypoint index)."""
+    stand in for its points (point index = keypoint index). The bearings are each image's,
+    computed once per image by the caller."""
     from .matchers.base import DatabaseView, QueryView
 
-    query = QueryView("a", fa.keypoints, camera_a.bearings(fa.keypoints), fa.colors,
-                      fa.descriptors, fa.image_size)
-    db = DatabaseView("b", np.arange(len(fb)), camera_b.bearings(fb.keypoints), fb.colors,
-                      fb.descriptors, fb.keypoints, fb.image_size)
+    query = QueryView("a", fa.keypoints, bearings_a, fa.colors, fa.descriptors, fa.image_size)
+    db = DatabaseView("b", np.arange(len(fb)), bearings_b, fb.colors, fb.descriptors,
+                      fb.keypoints, fb.image_size)
     m = matcher.match(query, [db])
     return m.keypoint_index, m.point_index
 
@@ -124,7 +124,7 @@ def retriangulate(rec: pycolmap.Reconstruction, feature_path: Path, detector: st
     edges = []
     for a, b in track(todo, description="triangulate: match", disable=not progress):
         ia, ib = index[a], index[b]
-        i, j = pair_matches(matcher, feats[a], feats[b], cameras[ia], cameras[ib])
+        i, j = pair_matches(matcher, feats[a], feats[b], bearings[a], bearings[b])
         if len(i) == 0:
             continue
         focal = max(cameras[ia].mean_focal, cameras[ib].mean_focal)
