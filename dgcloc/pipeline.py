@@ -367,21 +367,26 @@ def run_benchmark_scene(
     topk: int | None = None,
     pnp_overrides: Mapping[str, object] | None = None,
     verify: VerifyConfig | None = None,
+    detector: str | None = None,
     progress: bool = True,
     console: Console | None = None,
 ) -> RunOutputs:
     """One benchmark scene (:func:`dgcloc.datasets.prepare_scene`'s inputs) under its
     protocol: the protocol's top-k and PnP preset, with the options the user gave on top, so
-    the numbers are the protocol's unless asked otherwise."""
+    the numbers are the protocol's unless asked otherwise. ``detector`` as in
+    :class:`RunConfig`; the sfm route re-triangulates the model on learned keypoints."""
     console = console or Console()
     protocol = inputs.protocol
     conf = RunConfig(matcher=matcher, matcher_options=dict(matcher_options or {}),
                      topk=topk if topk is not None else protocol.topk,
                      pnp=configure(protocol.pnp, pnp_overrides), units=inputs.units,
-                     verify=verify)
+                     verify=verify, detector=detector)
     console.print(f"[bold]{inputs.dataset} / {inputs.scene}[/] ({protocol.name}, route "
-                  f"{inputs.route})")
-    return run_scene(scene_from_dataset(inputs), workdir, conf,
+                  f"{inputs.route}, {conf.detector} keypoints)")
+    scene = scene_from_dataset(inputs)
+    scene.notes.append(f"keypoints: {conf.detector}, at most {conf.max_keypoints} "
+                       f"(the protocol's published numbers: {protocol.detector})")
+    return run_scene(scene, workdir, conf,
                      title=f"{inputs.dataset} {inputs.scene} ({matcher}, {protocol.name})",
                      progress=progress, console=console)
 

@@ -10,9 +10,13 @@ poses:
    agree with the pair's known relative pose (epipolar distance);
 2. tracks = connected components of the matches; a track with two keypoints of one image is
    ambiguous and dropped;
-3. each track is triangulated by a linear multi-view DLT (batched over tracks) and kept when
-   it lies in front of every camera, reprojects within ``max_reprojection_px`` in each and
-   sees a triangulation angle of at least ``min_angle_deg``.
+3. each track is triangulated by a linear multi-view DLT (batched over tracks); while an
+   observation reprojects beyond ``max_reprojection_px``, the worst one of its track is
+   dropped and the track re-triangulated (``refine_rounds`` times, as COLMAP filters tracks
+   rather than losing them to one wrong match);
+4. a track is kept when two or more observations remain, it lies in front of each camera,
+   reprojects within ``max_reprojection_px`` in each and sees a triangulation angle of at
+   least ``min_angle_deg``.
 
 The output is a COLMAP model (cameras, images with poses and keypoints, points) that the map
 stage reads as any other.
@@ -33,7 +37,7 @@ from scipy.sparse.csgraph import connected_components
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d, camera_center
 from .io.features import Features, read_features_many
-from .options import COUNT, POSITIVE, bounded, check_fields
+from .options import COUNT, NON_NEGATIVE_INT, POSITIVE, bounded, check_fields
 
 # The matcher that pairs database images for each detector (2D-2D, same as 2D-3D's).
 PAIR_MATCHER = {"xfeat": "lighterglue", "sift": "sift-nn"}
@@ -45,6 +49,8 @@ class TriangulationConfig:
     max_epipolar_px: float = bounded(4.0, POSITIVE)
     max_reprojection_px: float = bounded(4.0, POSITIVE)
     min_angle_deg: float = bounded(1.5, POSITIVE)
+    # rounds that drop the worst observation of each track over the bound, then re-triangulate
+    refine_rounds: int = bounded(3, NON_NEGATIVE_INT, "--refine-rounds")
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -154,11 +160,44 @@ def retriangulate(rec: pycolmap.Reconstruction, feature_path: Path, detector: st
         raise DgclocError("re-triangulation: no consistent track", feature_path)
     kp = nodes - offsets[node_image]
     obs_bearings = gather([bearings[n] for n in names], node_image, kp)
+    keypoints = [feats[n].keypoints for n in names]
+    xyz, active, good = triangulate_and_filter(obs_bearings, track_id, node_image, kp,
+                                               keypoints, cameras, poses, conf)
+    if not good.any():
+        raise DgclocError("re-triangulation: no track passed the reprojection and angle tests "
+                          "(the database images' matches disagree with their poses, or the "
+                          "views they link are too close together)", feature_path)
+    keep = active & good[track_id]
+    return _write_model(images, rec, feats, xyz, track_id[keep], node_image[keep], kp[keep],
+                        output)
+
+
+def triangulate_and_filter(bearings: np.ndarray, track_id: np.ndarray, node_image: np.ndarray,
+                           kp: np.ndarray, keypoints: Sequence[np.ndarray],
+                           cameras: Sequence[Camera], poses: Sequence[Rigid3d],
+                           conf: TriangulationConfig
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulate the tracks; while an observation reprojects beyond the bound, drop the
+    worst one of its track (as COLMAP filters tracks rather than losing them to one wrong
+    match) and re-triangulate, ``refine_rounds`` times. Returns the (T, 3) points, the
+    observations still used and the tracks that pass :func:`_good_tracks`."""
+    n_tracks = int(track_id.max()) + 1
     rotations = np.stack([p.rotation for p in poses])[node_image]
     translations = np.stack([p.translation for p in poses])[node_image]
-    xyz = triangulate_tracks(obs_bearings, track_id, rotations, translations, n_tracks)
-    good = _good_tracks(xyz, track_id, node_image, kp, feats, names, cameras, poses, conf)
-    return _write_model(images, rec, feats, xyz, good, track_id, node_image, kp, output)
+    active = np.ones(len(kp), bool)
+    for round_ in range(conf.refine_rounds + 1):
+        xyz = triangulate_tracks(bearings[active], track_id[active], rotations[active],
+                                 translations[active], n_tracks)
+        err = _reprojection_errors(xyz, track_id, node_image, kp, keypoints, cameras, poses)
+        err[~active] = -np.inf
+        bad_tracks = np.unique(track_id[err > conf.max_reprojection_px])
+        if not len(bad_tracks) or round_ == conf.refine_rounds:
+            break
+        order = np.lexsort((-err, track_id))  # by track, worst observation first
+        first = np.flatnonzero(np.r_[True, track_id[order][1:] != track_id[order][:-1]])
+        worst = order[first]
+        active[worst[np.isin(track_id[worst], bad_tracks)]] = False
+    return xyz, active, _good_tracks(xyz, track_id, node_image, err, active, poses, conf)
 
 
 def gather(per_image: Sequence[np.ndarray], node_image: np.ndarray, kp: np.ndarray
@@ -209,27 +248,34 @@ def retriangulate_model(rec: pycolmap.Reconstruction, feature_path: Path, detect
     return read_model(retriangulate(rec, feature_path, detector, pairs, output, conf, progress))
 
 
-def _good_tracks(xyz: np.ndarray, track_id: np.ndarray, node_image: np.ndarray,
-                 kp: np.ndarray, feats: Mapping[str, Features], names: Sequence[str],
-                 cameras: Sequence[Camera], poses: Sequence[Rigid3d],
-                 conf: TriangulationConfig) -> np.ndarray:
-    """Tracks in front of every camera, within the reprojection bound in each, and with a
-    triangulation angle of at least ``min_angle_deg``."""
-    n_tracks = len(xyz)
-    ok = np.isfinite(xyz).all(axis=1)
-    ok_obs = np.ones(len(kp), bool)
-    centres = np.stack([camera_center(p) for p in poses])
-    for i, name in enumerate(names):
+def _reprojection_errors(xyz: np.ndarray, track_id: np.ndarray, node_image: np.ndarray,
+                         kp: np.ndarray, keypoints: Sequence[np.ndarray],
+                         cameras: Sequence[Camera], poses: Sequence[Rigid3d]) -> np.ndarray:
+    """Pixel reprojection error of every observation (inf behind its camera)."""
+    err = np.full(len(kp), np.inf)
+    for i in range(len(keypoints)):
         mine = np.flatnonzero(node_image == i)
         points_cam = poses[i].transform(xyz[track_id[mine]])
         front = points_cam[:, 2] > 0
-        err = np.full(len(mine), np.inf)
         if front.any():
-            err[front] = np.linalg.norm(
-                cameras[i].project(points_cam[front]) - feats[name].keypoints[kp[mine[front]]],
-                axis=1)
-        ok_obs[mine] = err <= conf.max_reprojection_px
-    ok &= np.bincount(track_id, weights=~ok_obs, minlength=n_tracks) == 0
+            err[mine[front]] = np.linalg.norm(
+                cameras[i].project(points_cam[front]) - keypoints[i][kp[mine[front]]], axis=1)
+    return err
+
+
+def _good_tracks(xyz: np.ndarray, track_id: np.ndarray, node_image: np.ndarray,
+                 err: np.ndarray, active: np.ndarray, poses: Sequence[Rigid3d],
+                 conf: TriangulationConfig) -> np.ndarray:
+    """Tracks with two or more active observations, in front of each camera and within the
+    reprojection bound in each, and with a triangulation angle of at least
+    ``min_angle_deg``."""
+    n_tracks = len(xyz)
+    ok = np.isfinite(xyz).all(axis=1)
+    ok &= np.bincount(track_id[active], minlength=n_tracks) >= 2
+    failing = active & ~(err <= conf.max_reprojection_px)
+    ok &= np.bincount(track_id[failing], minlength=n_tracks) == 0
+    track_id, node_image = track_id[active], node_image[active]
+    centres = np.stack([camera_center(p) for p in poses])
     # The largest angle between two rays of a track, from its extreme viewing directions:
     # the angle to the mean ray bounds it from below by half, so compare twice that.
     rays = xyz[track_id] - centres[node_image]
@@ -244,10 +290,11 @@ def _good_tracks(xyz: np.ndarray, track_id: np.ndarray, node_image: np.ndarray,
 
 
 def _write_model(images, rec: pycolmap.Reconstruction, feats: Mapping[str, Features],
-                 xyz: np.ndarray, good: np.ndarray, track_id: np.ndarray,
-                 node_image: np.ndarray, kp: np.ndarray, output: Path) -> Path:
+                 xyz: np.ndarray, track_id: np.ndarray, node_image: np.ndarray, kp: np.ndarray,
+                 output: Path) -> Path:
     """The model: the cameras and poses of ``rec``'s images, every keypoint as a 2D point
-    (COLMAP's pixel convention), the good tracks as 3D points coloured by their keypoints."""
+    (COLMAP's pixel convention), the tracks of the observations given as 3D points coloured
+    by their keypoints."""
     model = pycolmap.Reconstruction()
     for im in images:
         camera = rec.cameras[im.camera_id]
@@ -257,9 +304,8 @@ def _write_model(images, rec: pycolmap.Reconstruction, feats: Mapping[str, Featu
         model.add_image_with_trivial_frame(
             pycolmap.Image(name=im.name, keypoints=keypoints, camera_id=im.camera_id,
                            image_id=im.image_id), im.cam_from_world())
-    keep = good[track_id]
-    order = np.argsort(track_id[keep], kind="stable")
-    tid, img, k = track_id[keep][order], node_image[keep][order], kp[keep][order]
+    order = np.argsort(track_id, kind="stable")
+    tid, img, k = track_id[order], node_image[order], kp[order]
     colors = gather([feats[im.name].colors.astype(np.float64) for im in images], img, k)
     color_sum = np.zeros((len(xyz), 3))
     np.add.at(color_sum, tid, colors)
@@ -272,8 +318,6 @@ def _write_model(images, rec: pycolmap.Reconstruction, feats: Mapping[str, Featu
                     for i, j in zip(image_ids[start:end], k[start:end], strict=True)]
         model.add_point3D(xyz[tid[start]], pycolmap.Track(elements),
                           color[tid[start]].astype(np.uint8))
-    if model.num_points3D() == 0:
-        raise DgclocError("re-triangulation: no track passed the reprojection and angle tests")
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     model.write(output)

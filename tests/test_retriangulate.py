@@ -7,8 +7,13 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from dgcloc.geometry import Rigid3d
-from dgcloc.retriangulate import epipolar_distance, triangulate_tracks
+from dgcloc.geometry import Camera, Rigid3d
+from dgcloc.retriangulate import (
+    TriangulationConfig,
+    epipolar_distance,
+    triangulate_and_filter,
+    triangulate_tracks,
+)
 
 
 def _rotation(axis, angle):
@@ -40,6 +45,34 @@ def test_batched_triangulation_and_epipolar_distance_are_exact():
     assert np.allclose(epipolar_distance(ba, bb, poses[0], poses[1]), 0, atol=1e-12)
     shifted = bb + [0, 0.01]  # off the epipolar line
     assert (epipolar_distance(ba, shifted, poses[0], poses[1]) > 1e-3).all()
+
+
+def test_a_wrong_observation_is_dropped_and_its_track_kept():
+    """COLMAP-style track filtering: one mismatched keypoint costs its observation, not the
+    track; a track left with one observation goes; a track seen from too close views goes."""
+    rng = np.random.default_rng(1)
+    camera = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+    poses = [Rigid3d(_rotation([0, 1, 0], 0.05 * i), np.array([-0.5 * i, 0, 0]))
+             for i in range(4)]
+    xyz = rng.normal(size=(30, 3)) * [1, 1, 0.3] + [0.7, 0, 6]
+    track_id = np.repeat(np.arange(30), 4)
+    node_image = np.tile(np.arange(4), 30)
+    keypoints = [camera.project(p.transform(xyz)) for p in poses]
+    kp = track_id.copy()  # keypoint t of every image observes point t
+    keypoints[2][0] += [40, -25]  # track 0: one wrong observation in image 2
+    keep = ~((track_id == 1) & (node_image > 0))  # track 1: seen by image 0 only
+    bearings = np.concatenate([camera.bearings(k) for k in keypoints])[node_image * 30 + kp]
+    got, active, good = triangulate_and_filter(
+        bearings[keep], track_id[keep], node_image[keep], kp[keep], keypoints, [camera] * 4,
+        poses, TriangulationConfig())
+    assert good[0] and not good[1] and good[2:].all()
+    assert np.allclose(got[0], xyz[0], atol=1e-6)
+    dropped = ~active & (track_id[keep] == 0)
+    assert node_image[keep][dropped].tolist() == [2]
+    assert active[track_id[keep] > 1].all()
+    tight = TriangulationConfig(min_angle_deg=20.0)  # wider than any pair sees
+    assert not triangulate_and_filter(bearings, track_id, node_image, kp, keypoints,
+                                      [camera] * 4, poses, tight)[2].any()
 
 
 @pytest.mark.slow

@@ -327,8 +327,9 @@ def localize(
     ] = None,
     detector: Annotated[
         str | None,
-        typer.Option(help="Whole run: sift | xfeat (dgcloc[learned]); default: the matcher's "
-                          "(xfeat for lighterglue and xfeat-nn), else sift."),
+        typer.Option(help="Whole run or --dataset/--scene: sift | xfeat (dgcloc[learned]); "
+                          "default: the matcher's (xfeat for lighterglue and xfeat-nn), else "
+                          "sift."),
     ] = None,
 ):
     """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run.
@@ -363,11 +364,8 @@ def localize(
         if adapt_minutes is not None:
             raise DgclocError("--adapt-minutes is for a whole run on your own scene (--images "
                               "and --sfm); adapt a benchmark scene's map with `dgcloc adapt`")
-        if detector is not None:
-            raise DgclocError("--detector is for a whole run on your own scene (--images and "
-                              "--sfm); the dataset routes extract SIFT")
         _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk,
-                          overrides, verify_conf())
+                          overrides, verify_conf(), detector)
         return
     pnp = configure("default", overrides)
     if workdir is None:
@@ -442,8 +440,9 @@ def _verify(matcher: str, adapted: bool, enabled: bool, min_inliers: int | None,
 
 
 def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk, overrides,
-                      verify):
-    """A benchmark scene (or all of a dataset's) with the dataset protocol's defaults."""
+                      verify, detector):
+    """A benchmark scene (or all of a dataset's) with the dataset protocol's defaults. Runs
+    on learned keypoints get their own default output folder (``<scene>-<detector>``)."""
     from ..datasets import BENCHMARK_PROTOCOLS, DATASETS, prepare_scene
     from ..pipeline import run_benchmark_scene
     from ..pnp import configure
@@ -469,13 +468,15 @@ def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, to
     for name in scenes:
         if workdir is None:
             out = layout.outputs_dir(dataset, name)
+            if detector not in (None, "sift"):
+                out = out.with_name(f"{out.name}-{detector}")
         else:
             out = workdir if len(scenes) == 1 else workdir / name
         with explain_missing_data(dataset, root, name, route):
             inputs = prepare_scene(dataset, name, root, out, route)
         res = run_benchmark_scene(inputs, out, matcher=matcher, matcher_options=options,
                                   topk=topk, pnp_overrides=overrides, verify=verify,
-                                  console=console)
+                                  detector=detector, console=console)
         console.print(f"{localized(res.results)} → {res.poses}")
 
 

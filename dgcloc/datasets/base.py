@@ -14,7 +14,7 @@ from typing import Literal
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
-from ..scene_map import SceneMap, build_map, read_model
+from ..scene_map import SceneMap, map_of_model, read_model
 
 Route = Literal["sfm", "depth"]
 
@@ -36,7 +36,8 @@ class Protocol:
     merge: str = "after"  # merge after match: each retrieved db image matched separately
     pnp: str = "hloc"  # preset in dgcloc.localize.confs
     thresholds: tuple[tuple[float, float], ...] = HLOC_THRESHOLDS
-    detector: str = "SIFT, 1024 keypoints (dgcloc extract)"
+    # the keypoints of the protocol's published numbers (reports name the run's own beside it)
+    detector: str = "SIFT"
     notes: str = ""
 
 
@@ -47,6 +48,7 @@ BENCHMARK_PROTOCOLS: dict[tuple[str, str], Protocol] = {
         retrieval="DenseVLAD top-10 (7scenes_densevlad_retrieval_top_10/<scene>_top10.txt)",
         gt="poses of Sattler's triangulated SIFT model (7scenes_sfm_triangulated)",
         pnp="hloc",
+        detector="SuperPoint 4096, r1024 (hloc)",
         notes="reference = SIFT model minus list_test.txt; hloc localizes at 12 px, "
               "no covisibility clustering",
     ),
@@ -65,6 +67,8 @@ BENCHMARK_PROTOCOLS: dict[tuple[str, str], Protocol] = {
         retrieval="NetVLAD top-10 (pairs-query-netvlad10.txt); without it dgcloc's VLAD",
         gt="poses of Sattler's empty_all model (not the PoseNet txt, hloc#249)",
         pnp="hloc",
+        detector="SuperPoint (hloc 4096 r1024; DGC-GNN 1024 at full resolution); the "
+                 "learned stand-in here is --detector xfeat",
         notes="model_train rescaled from 1024 px to the full images; GoMatch/DGC-GNN "
               "evaluate without GreatCourt",
     ),
@@ -111,9 +115,10 @@ class SceneInputs:
             if self.scene_map is None:
                 raise DgclocError("building the map needs the features.h5 of the db images")
             return self.scene_map
-        if self.map_builder is not None:
-            self.scene_map = self.map_builder(Path(feature_path))
-        else:
-            self.scene_map = build_map(read_model(self.sfm), Path(feature_path),
-                                       progress=progress)
+        feature_path = Path(feature_path)
+        if self.map_builder is not None:  # depth route: 3D points at any detector's keypoints
+            self.scene_map = self.map_builder(feature_path)
+        else:  # learned keypoints re-triangulate the model beside the features file
+            self.scene_map = map_of_model(read_model(self.sfm), feature_path, (),
+                                          feature_path.parent, progress=progress)
         return self.scene_map
