@@ -121,6 +121,20 @@ def test_the_shipped_recipe_configs_load_and_differ_only_in_lr():
     assert tune["lr"] < base["lr"]
 
 
+def test_the_training_v2_branches_differ_only_where_the_model_card_says():
+    """Branches are compared on the same compute, so they share every other key."""
+    recipe = Path(__file__).resolve().parents[1] / "pipelines" / "training_v2"
+    balanced, extra, small = (asdict(TrainConfig.from_file(recipe / f"{n}.json"))
+                              for n in ("balanced", "balanced_extra", "small_natural"))
+    assert balanced["loss"] == "balanced" and list(balanced["natural_schedule"]) == [0.25, 1.0, 4]
+    assert {k for k in balanced if balanced[k] != extra[k]} == {"output", "train_caches"}
+    assert extra["train_caches"][:-1] == balanced["train_caches"]
+    assert extra["train_caches"][-1].endswith("train_sfm_extra.h5")
+    assert {k for k in balanced if balanced[k] != small[k]} == {
+        "output", "init_weights", "model", "lr", "outlier_rate", "natural_schedule"}
+    assert small["outlier_rate"] is None and small["init_weights"] is None
+
+
 def test_weights_export_gives_the_trained_model(tmp_path, caches):
     """`dgcloc weights export` turns last.ckpt into a file --weights loads (fp32 exact)."""
     trainer = Trainer(config(tmp_path, caches, max_steps=1, val_caches=[]))

@@ -1,7 +1,7 @@
 """Choose among trained weights by localization on the benchmark's validation scenes only.
 
     python pipelines/shipped_model/select_by_localization.py RUN/snapshots/*.pt \
-        --output outputs/select [--folds 5]
+        --output outputs/select [--folds 5] [--scenes british_museum ...]
 
 Each candidate (a weights file: training snapshots, ``best_weights.pt``, the shipped weights)
 localizes the validation folds' queries (``dgcloc benchmark localization --split validation
@@ -9,6 +9,8 @@ localizes the validation folds' queries (``dgcloc benchmark localization --split
 queries within (1 % of depth, 2°) among the poses that DGC-GNN's verification rule accepts,
 summed over both solvers; ties go to fewer wrong accepted poses (the precision of accepted
 poses), then to more queries within (1 %, 2°) among every pose. Pair AUC is not a criterion.
+``--scenes`` narrows the validation scenes (a model trained on some of them is selected on the
+others); evaluation scenes are refused.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import json
 from pathlib import Path
 
 from dgcloc import benchmark, layout
-from dgcloc.benchmark import THRESHOLDS, accepted, load_records, merge_folds, within
+from dgcloc.benchmark import THRESHOLDS, accepted, load_records, merge_folds, select_scenes, within
+from dgcloc.errors import DgclocError
 from dgcloc.verification import default_for
 
 
@@ -36,11 +39,18 @@ def score(records_path: Path) -> dict:
             "every_within": sum(within(q, strict) for q in queries)}
 
 
-def main(candidates: list[Path], output: Path, folds: int, shared: Path | None) -> Path:
+def main(candidates: list[Path], output: Path, folds: int, shared: Path | None,
+         scenes: tuple[str, ...] = ()) -> Path:
+    chosen = select_scenes(scenes, "validation")
+    if len(chosen) < len(scenes) or not chosen:
+        raise DgclocError("selection runs on validation scenes only; "
+                          f"{', '.join(s.name for s in select_scenes(scenes, 'evaluation'))} "
+                          "are evaluation scenes")
     scores = {}
     for i, weights in enumerate(candidates):
         name = f"{i:02d}-{weights.stem}"
-        benchmark.main(shared or layout.shared_folder(), output / name, split="validation",
+        benchmark.main(shared or layout.shared_folder(), output / name, scene_names=scenes,
+                       split="validation",
                        matcher_names=("dgcgnn",), matcher_options={"dgcgnn": {"weights": weights}},
                        folds=folds, scene_cache=output / "scenes")
         scores[str(weights)] = score(output / name / "records.json")
@@ -51,7 +61,8 @@ def main(candidates: list[Path], output: Path, folds: int, shared: Path | None) 
               f"(1 %, 2°), {s['verified_wrong']} wrong of {s['accepted']} accepted; every pose "
               f"{s['every_within']}/{s['queries']}")
     path = output / "selection.json"
-    path.write_text(json.dumps({"chosen": best, "folds": folds, "scores": scores}, indent=1))
+    path.write_text(json.dumps({"chosen": best, "folds": folds,
+                                "scenes": [s.name for s in chosen], "scores": scores}, indent=1))
     return path
 
 
@@ -61,5 +72,7 @@ if __name__ == "__main__":
     parser.add_argument("--output", type=Path, default=Path("outputs/select"))
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--shared", type=Path, default=None)
+    parser.add_argument("--scenes", nargs="*", default=(),
+                        help="validation scenes to select on (default: all of them)")
     args = parser.parse_args()
-    main(args.weights, args.output, args.folds, args.shared)
+    main(args.weights, args.output, args.folds, args.shared, tuple(args.scenes))
