@@ -197,7 +197,10 @@ class QueryRecord:
     rotation_deg: float
     verification: dict | None
     num_matches: int
-    time_s: float
+    time_s: float  # matching and PnP of this query
+    # the query's own feature extraction (its run's mean; None in records from before it was
+    # measured); map building is offline and not counted
+    extract_s: float | None = None
 
 
 @dataclass
@@ -228,9 +231,9 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     out = Path(out)
     wanted = sorted(set(prepared.db_names) | set(prepared.queries))
     topk = min(TOPK, len(prepared.db_names))
-    stages: dict[str, tuple[Path, scene_map.SceneMap, Path]] = {}
+    stages: dict[str, tuple[Path, scene_map.SceneMap, Path, float]] = {}
 
-    def inputs(detector: str) -> tuple[Path, scene_map.SceneMap, Path]:
+    def inputs(detector: str) -> tuple[Path, scene_map.SceneMap, Path, float]:
         if detector not in stages:
             suffix = "" if detector == "sift" else f"-{detector}"
             feature_path = out / f"features{suffix}.h5"
@@ -248,14 +251,15 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
             pairs_path = out / f"pairs-query{suffix}.txt"
             write_pairs(pairs_path, retrieval_pairs(feature_path, list(prepared.queries),
                                                     smap.image_names, topk))
-            stages[detector] = (feature_path, smap, pairs_path)
+            stages[detector] = (feature_path, smap, pairs_path,
+                                query_extract_time(prepared, out / f"features{suffix}", detector))
         return stages[detector]
 
     records = []
     for name in matcher_names:
         # "dgcgnn+adapt5min": the dgcgnn matcher with that label's options (adapted weights)
         base, detector = label_parts(name)
-        feature_path, smap, pairs_path = inputs(detector)
+        feature_path, smap, pairs_path, extract_time = inputs(detector)
         matcher = matchers.create(base, **(matcher_options or {}).get(name, {}))
         matches_path = out / f"matches-{name}.h5"
         lists = match_stage.topk_lists(read_pairs(pairs_path), prepared.queries, smap, topk)
@@ -284,9 +288,28 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
                     r.name, r.estimate is not None, err.center_error / prepared.depth,
                     err.rotation_deg,
                     None if r.verification is None else r.verification.to_dict(),
-                    r.num_matches, match_time + r.time_s))
+                    r.num_matches, match_time + r.time_s, extract_time))
             records.append(run)
     return records
+
+
+def query_extract_time(prepared: PreparedScene, stem: Path, detector: str) -> float:
+    """Seconds per query to extract its features, as a user's query would be: the queries
+    alone, into a scratch file, the detector loaded once. Cached in ``<stem>.time.json`` for
+    the features file's fingerprint."""
+    timing = stem.with_name(f"{stem.name}.time.json")
+    features = features_provenance(stem.with_name(f"{stem.name}.h5")).fingerprint
+    cached = json.loads(timing.read_text()) if timing.exists() else {}
+    if cached.get("features") != features:
+        scratch = stem.with_name(f"{stem.name}-timing.h5")
+        start = time.perf_counter()
+        extract_stage.main(prepared.images, scratch, sorted(prepared.queries), detector,
+                           overwrite=True, progress=False)
+        cached = {"features": features,
+                  "extract_per_query_s": (time.perf_counter() - start) / len(prepared.queries)}
+        scratch.unlink()
+        write_text_atomic(timing, json.dumps(cached))
+    return cached["extract_per_query_s"]
 
 
 def adapt_budgets(minutes: Sequence[float] = (), steps: Sequence[int] = ()) -> list[dict]:
@@ -374,6 +397,8 @@ def summarize(run: RunRecord, verify: VerifyConfig) -> dict:
         "precision": len(good) / len(ok) if ok else float("nan"),
         "wrong_accepted": len(ok) - len(good),
         "time_per_query_s": float(np.mean([q.time_s for q in run.queries])) if n else 0.0,
+        "extract_per_query_s": float(np.mean([q.extract_s for q in run.queries]))
+        if n and all(q.extract_s is not None for q in run.queries) else float("nan"),
     }
 
 

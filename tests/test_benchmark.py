@@ -92,7 +92,9 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
         best = min(record.queries, key=lambda q: q.translation_rel)
         assert best.estimated and best.translation_rel < 0.05, record.matcher
         assert best.verification["num_inliers"] > 20
+        assert all(q.extract_s > 0 for q in record.queries)  # the query's own extraction
     run = tmp_path / "runs" / "et" / "fold0"
+    assert not list(run.glob("*-timing.h5"))  # the timing's scratch file is gone
     assert (run / "features-xfeat.h5").exists() and (run / "model-xfeat").is_dir()
     made = (run / "map-xfeat.h5").stat().st_mtime_ns
     benchmark.main(shared, tmp_path, ["et"], matcher_names=["lighterglue"], solvers=["opencv"],
@@ -100,6 +102,8 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
     assert (run / "map-xfeat.h5").stat().st_mtime_ns == made  # reused, not re-triangulated
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert {s["output"] for s in summary} == {"verified (default)", "every pose"}
+    assert all(s["extract_per_query_s"] > 0 for s in summary)
+    assert "| extract / query | match + PnP / query |" in md.read_text()
 
 
 def test_adaptation_budgets_and_labels():
