@@ -70,6 +70,25 @@ def test_learned_matchers_find_matches_between_real_photos(xfeat_file, photos):
         assert matchers.required_detector(name) == "xfeat"
 
 
+def test_lighterglue_early_stopping_is_per_matcher(xfeat_file, photos):
+    """Two matchers share the network; each runs with its own depth_confidence."""
+    query, db = views(xfeat_file, photos)
+    early = matchers.create("lighterglue", depth_confidence=0.9)
+    full = matchers.create("lighterglue")
+    assert early.model is full.model
+    assert early.describe()["depth_confidence"] == 0.9
+    stops = []
+    hook = full.model.net.register_forward_hook(lambda _m, _i, out: stops.append(out["stop"]))
+    m_early, m_full = early.match(query, [db]), full.match(query, [db])
+    hook.remove()
+    assert stops[0] < stops[1] == 6 and len(m_full) > 50
+    common = set(zip(m_early.keypoint_index, m_early.point_index, strict=True)) \
+        & set(zip(m_full.keypoint_index, m_full.point_index, strict=True))
+    assert len(common) > 0.8 * len(m_full)
+    with pytest.raises(DgclocError, match="--depth-confidence"):
+        matchers.create("lighterglue", depth_confidence=2.0)
+
+
 def test_detector_mismatch_is_refused(xfeat_file, caplog):
     from dgcloc.match import check_detector
     from dgcloc.pipeline import RunConfig

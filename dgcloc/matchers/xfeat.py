@@ -65,6 +65,9 @@ class XFeatNNMatcher:
 @dataclass(frozen=True)
 class LighterGlueConfig:
     min_confidence: float = bounded(0.1, UNIT_INTERVAL, "--min-confidence")  # the wheel's
+    # LightGlue's early stopping: a pair stops after the layer where this fraction of its
+    # points is confident (the checkpoint trains the confidence heads); -1: all 6 layers
+    depth_confidence: float = bounded(-1.0, Bounds(low=-1, high=1), "--depth-confidence")
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -76,11 +79,11 @@ class LighterGlueMatcher:
     needs_descriptors = True
     detector = "xfeat"
 
-    def __init__(self, min_confidence: float = 0.1):
+    def __init__(self, min_confidence: float = 0.1, depth_confidence: float = -1.0):
         from ..learned import lighterglue_model
 
-        self.conf = LighterGlueConfig(min_confidence)
-        self.model = lighterglue_model()
+        self.conf = LighterGlueConfig(min_confidence, depth_confidence)
+        self.model = lighterglue_model()  # shared: its settings are set at every call
 
     def describe(self) -> dict:
         return {"name": self.name, **asdict(self.conf)}
@@ -98,6 +101,7 @@ class LighterGlueMatcher:
 
         k0, d0, s0 = side(query.keypoints, query.descriptors, query.image_size)
         k1, d1, s1 = side(db.keypoints, db.descriptors, db.image_size)
+        self.model.net.conf.depth_confidence = self.conf.depth_confidence
         out = self.model({"keypoints0": k0, "keypoints1": k1, "descriptors0": d0,
                           "descriptors1": d1, "image_size0": s0, "image_size1": s1},
                          min_conf=self.conf.min_confidence)
