@@ -46,7 +46,7 @@ from .log import logger
 from .options import POSITIVE, Bounds, check_number
 from .pairs import retrieval_pairs
 from .pnp import PnPConfig, confs
-from .provenance import Provenance, existing_fingerprint, fingerprint
+from .provenance import existing_fingerprint, fingerprint
 from .verification import Verification, VerifyConfig
 
 Split = Literal["validation", "evaluation"]
@@ -240,9 +240,8 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
             extract_stage.main(prepared.images, feature_path, wanted, detector,
                                progress=progress)
             map_path = out / f"map{suffix}.h5"
-            expected = Provenance.create(
-                "map", scene_map.map_settings(prepared.db_model),
-                {"features": features_provenance(feature_path).fingerprint})
+            expected = scene_map.map_provenance(scene_map.map_settings(prepared.db_model),
+                                                features_provenance(feature_path))
             if existing_fingerprint(map_path, "map") == expected.fingerprint:
                 smap = scene_map.SceneMap.load(map_path)  # re-triangulation is not redone
             else:

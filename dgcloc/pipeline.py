@@ -40,7 +40,7 @@ from .localize import localize_all, write_pose_outputs
 from .log import logger
 from .options import COUNT, POSITIVE, bounded, check_fields
 from .pnp import PnPConfig, PoseResult, configure
-from .provenance import Provenance, existing_fingerprint, file_digest, fingerprint
+from .provenance import existing_fingerprint, file_digest, fingerprint
 from .report import JSON_NAME, plural, print_report, write_report
 from .scene_map import SceneMap
 from .verification import VerifyConfig, default_for
@@ -252,8 +252,7 @@ def run_scene(
 
     t = time.perf_counter()
     map_path = workdir / layout.MAP
-    map_prov = Provenance.create("map", scene.map_settings,
-                                 {"features": features_prov.fingerprint})
+    map_prov = scene_map.map_provenance(scene.map_settings, features_prov)
     if existing_fingerprint(map_path, "map") == map_prov.fingerprint:
         smap = SceneMap.load(map_path)
     else:

@@ -25,7 +25,7 @@ stage reads as any other.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +41,9 @@ from .options import COUNT, NON_NEGATIVE_INT, POSITIVE, bounded, check_fields
 
 # The matcher that pairs database images for each detector (2D-2D, same as 2D-3D's).
 PAIR_MATCHER = {"xfeat": "lighterglue", "sift": "sift-nn"}
+# Changes when the same inputs would triangulate differently (2: track refinement), so maps
+# of learned keypoints are rebuilt rather than reused.
+RETRIANGULATION_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,11 @@ class TriangulationConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+def retriangulation_settings(conf: TriangulationConfig = TriangulationConfig()) -> dict:
+    """What a re-triangulated map depends on besides its inputs (recorded in its provenance)."""
+    return {"version": RETRIANGULATION_VERSION, **asdict(conf)}
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

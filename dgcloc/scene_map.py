@@ -444,10 +444,23 @@ def main(
     scene_map = map_of_model(rec, feature_path, exclude, Path(map_path).parent, progress,
                              max_align_px)
     check_not_empty(scene_map, model_dir, exclude)
-    scene_map.provenance = Provenance.create(
-        "map", map_settings(model_dir, exclude, max_align_px), {"features": features.fingerprint})
+    scene_map.provenance = map_provenance(map_settings(model_dir, exclude, max_align_px),
+                                          features)
     scene_map.save(map_path)
     return scene_map
+
+
+def map_provenance(settings: dict, features: Provenance) -> Provenance:
+    """A map's provenance: what it is built from and, on learned keypoints, how the model is
+    re-triangulated on them (so a change there rebuilds the map; SIFT maps keep theirs)."""
+    from .features import detector_of
+
+    settings = dict(settings)
+    if detector_of(features.settings) != "sift":
+        from .retriangulate import retriangulation_settings
+
+        settings["retriangulation"] = retriangulation_settings()
+    return Provenance.create("map", settings, {"features": features.fingerprint})
 
 
 def check_not_empty(scene_map: SceneMap, model_dir: Path, exclude: Iterable[str]) -> None:

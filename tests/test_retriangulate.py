@@ -95,3 +95,19 @@ def test_whole_run_on_xfeat_retriangulates_the_map(tmp_path):
     assert np.median(smap.obs_align_error) < 1.0
     log = json.loads(out.log.read_text())
     assert log["queries"][0]["num_matches"] > 50
+
+
+def test_maps_of_learned_keypoints_record_how_they_were_triangulated():
+    """A change to the re-triangulation rebuilds XFeat maps; SIFT maps keep their fingerprint."""
+    from dgcloc.provenance import Provenance
+    from dgcloc.retriangulate import RETRIANGULATION_VERSION
+    from dgcloc.scene_map import map_provenance
+
+    def features(detector):
+        return Provenance.create("extract", {"config": {"detector": detector}}, {})
+
+    sift = map_provenance({"model": "m"}, features("sift"))
+    assert sift.settings == {"model": "m"}
+    xfeat = map_provenance({"model": "m"}, features("xfeat"))
+    assert xfeat.settings["retriangulation"]["version"] == RETRIANGULATION_VERSION
+    assert xfeat.settings["retriangulation"]["refine_rounds"] == 3
