@@ -28,6 +28,9 @@ def train_data(
         list[Path] | None, typer.Option(help="synthetic: folders of photos used as textures.")
     ] = None,
     db_per_query: Annotated[int, typer.Option(help="Database images per query.")] = 1,
+    detector: Annotated[str, typer.Option(
+        help="sfm: keypoints of both sides, sift | xfeat (the model is then re-triangulated "
+             "on them; dgcloc[learned]).")] = "sift",
     overwrite: Annotated[bool, typer.Option(help="Start the cache afresh.")] = False,
     trust_pickle: Annotated[
         bool,
@@ -47,7 +50,8 @@ def train_data(
                       images=images or (), sfm=sfm or (),
                       megadepth=megadepth, scenes=scene or (), rgbd=rgbd or (),
                       rgbd_format=rgbd_format, pairs=pairs, textures=textures or (),
-                      db_per_query=db_per_query)
+                      db_per_query=db_per_query, **({"detector": detector} if kind == "sfm"
+                                                    else {}))
     console.print(f"samples: {path}")
 
 

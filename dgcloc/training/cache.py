@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Protocol
 
@@ -137,6 +138,7 @@ def make_source(
     outlier_rate: tuple[float, float] | None = None,
     work_dir: Path | None = None,
     trust_pickle: bool = False,
+    detector: str = "sift",
 ):
     """The sample source the CLI options describe (see :func:`main`).
 
@@ -145,13 +147,24 @@ def make_source(
     """
     from ..datasets.sevenscenes import scene_frames
     from .rgbd_samples import RgbdSampleConfig, RgbdSource, read_scannet
-    from .sfm_samples import SfmSampleConfig, SfmScene, SfmSource, colmap_scene_from_images
+    from .sfm_samples import (
+        TRAIN_EXTRACT,
+        SfmSampleConfig,
+        SfmScene,
+        SfmSource,
+        colmap_scene_from_images,
+        scene_for,
+    )
     from .synthetic import KINDS, SyntheticConfig, SyntheticSource, TextureBank
 
     if kind == "sfm":
+        extract = replace(TRAIN_EXTRACT, detector=detector)
         config = SfmSampleConfig(db_per_query=db_per_query, outlier_rate=outlier_rate,
-                                 min_partners=3 if min_partners is None else min_partners)
+                                 min_partners=3 if min_partners is None else min_partners,
+                                 extract=extract)
         if megadepth is not None:
+            if detector != "sift":
+                raise DgclocError("MegaDepth samples are built on SIFT keypoints only")
             if not scenes:
                 raise DgclocError("MegaDepth needs at least one --scene")
             return SfmSource([SfmScene.from_megadepth(megadepth, s, trust_pickle)
@@ -161,12 +174,17 @@ def make_source(
                               "--megadepth with --scene")
         if sfm and len(sfm) != len(images):
             raise DgclocError(f"{len(images)} --images folders but {len(sfm)} --sfm models")
+        if megadepth is None and detector != "sift" and work_dir is None:
+            raise DgclocError("samples on learned keypoints need a work folder (the model is "
+                              "re-triangulated on them)")
         if sfm:
-            return SfmSource([SfmScene.from_colmap(m, i) for m, i in zip(sfm, images,
-                                                                           strict=True)], config)
+            return SfmSource([scene_for(m, i, Path(work_dir or ".") / f"{k:02d}", extract)
+                              for k, (m, i) in enumerate(zip(sfm, images, strict=True))],
+                             config)
         if work_dir is None:
             raise DgclocError("reconstructing --images needs a work folder")
-        return SfmSource([colmap_scene_from_images(Path(i), Path(work_dir) / f"{k:02d}")
+        return SfmSource([colmap_scene_from_images(Path(i), Path(work_dir) / f"{k:02d}",
+                                                   extract=extract)
                           for k, i in enumerate(images)], config)
     if kind == "rgbd":
         if not rgbd:

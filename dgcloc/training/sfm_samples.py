@@ -11,6 +11,9 @@ As DGC-GNN builds them from MegaDepth (spec §1.2, §1.6, §3.3, §5.1):
 * db side: the SfM points observed by the db image, projected with its own camera and pose
   and tied to its own fresh SIFT keypoints by mutual nearest neighbour, without threshold;
   bearings in the db frame, colours from the SfM points;
+* learned keypoints (``SfmSampleConfig.extract`` with ``detector="xfeat"``) on both sides: the
+  model is first re-triangulated on them (:func:`retriangulated_scene`, as the localization
+  maps of learned keypoints are), so the db points sit on the db image's own keypoints;
 * GT: reprojection with the query pose (:func:`ground_truth_pairs`).
 
 Sources: any COLMAP model plus its image folder (:meth:`SfmScene.from_colmap`), or
@@ -29,7 +32,7 @@ import pycolmap
 import scipy.sparse
 
 from ..errors import DgclocError
-from ..features import ExtractConfig, extract_sift, read_image_rgb
+from ..features import ExtractConfig, extract_features, read_image_rgb
 from ..geometry import Camera, Rigid3d
 from ..io.features import Features
 from ..io.safe_load import first_line
@@ -264,7 +267,7 @@ class SfmSource:
                 "config": config_record(self.config)}
 
     def view_features(self, scene_index: int, view_index: int) -> tuple[Features, Camera]:
-        """SIFT keypoints and colours of a view (computed once), and its camera."""
+        """Keypoints and colours of a view (computed once), and its camera."""
         key = (scene_index, view_index)
         if key not in self._features:
             view = self.scenes[scene_index].views[view_index]
@@ -278,7 +281,7 @@ class SfmSource:
                 raise DgclocError(
                     f"image is {w}x{h} but its camera is {camera.width}x{camera.height}",
                     view.path)
-            self._features[key] = (extract_sift(image, self.config.extract), camera)
+            self._features[key] = (extract_features(image, self.config.extract), camera)
         return self._features[key]
 
     def sample(self, index: int, seed: int = 0) -> MatchingSample | None:
@@ -314,10 +317,46 @@ class SfmSource:
         return maybe_control_outliers(sample, c.outlier_rate, c.npts, seed, index)
 
 
-def colmap_scene_from_images(image_dir: Path, work_dir: Path, seed: int = 0) -> SfmScene:
-    """Reconstruct a folder of photos with pycolmap (dgcloc.sfm) and load it as a scene."""
+def colmap_scene_from_images(image_dir: Path, work_dir: Path, seed: int = 0,
+                             extract: ExtractConfig = TRAIN_EXTRACT) -> SfmScene:
+    """Reconstruct a folder of photos with pycolmap (dgcloc.sfm) and load it as a scene (on
+    learned keypoints: re-triangulated on them)."""
     from ..sfm import reconstruct
 
     image_dir = Path(image_dir)
     model_dir = reconstruct(image_dir, Path(work_dir), seed=seed)
-    return SfmScene.from_colmap(model_dir, image_dir)
+    return scene_for(model_dir, image_dir, Path(work_dir), extract)
+
+
+def scene_for(model_dir: Path, image_dir: Path, work_dir: Path,
+              extract: ExtractConfig = TRAIN_EXTRACT) -> SfmScene:
+    """The scene of a COLMAP model for samples on ``extract``'s keypoints."""
+    if extract.detector == "sift":
+        return SfmScene.from_colmap(model_dir, image_dir)
+    return retriangulated_scene(model_dir, image_dir, work_dir, extract)
+
+
+def retriangulated_scene(model_dir: Path, image_dir: Path, work_dir: Path,
+                         extract: ExtractConfig) -> SfmScene:
+    """A COLMAP model re-triangulated, poses fixed, on learned keypoints of its registered
+    images (``work_dir/features-<detector>.h5``, ``work_dir/model-<detector>``): its points
+    then sit on the keypoints the samples are built from. Both are reused when present."""
+    from dataclasses import replace
+
+    from .. import features as extract_stage
+    from ..retriangulate import retriangulate_model
+
+    image_dir, work_dir = Path(image_dir), Path(work_dir)
+    detector = extract.detector
+    rec = read_model(model_dir)
+    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    feature_path = work_dir / f"features-{detector}.h5"
+    # descriptors for the 2D-2D matching; the keypoints are those the samples extract again
+    extract_stage.main(image_dir, feature_path, names, replace(extract, keep_descriptors=True),
+                       progress=False)
+    output = work_dir / f"model-{detector}"
+    if not (output / "points3D.bin").is_file():
+        retriangulate_model(rec, feature_path, detector, [], output, progress=False)
+    return SfmScene.from_colmap(output, image_dir,
+                                name=image_dir.parent.name if image_dir.name == "images"
+                                else image_dir.name)
