@@ -51,7 +51,8 @@ class AdaptConfig:
     """The adaptation recipe (docs/model_card.md, "Scene adaptation", says how it was chosen)."""
 
     weights: Path | None = None  # start from these; None: the shipped weights
-    minutes: float | None = bounded(8.0, POSITIVE, "--minutes")
+    # the best of 2, 5 and 10 minutes on the validation scenes (docs/model_card.md)
+    minutes: float | None = bounded(10.0, POSITIVE, "--minutes")
     steps: int | None = bounded(None, COUNT, "--steps")  # given: the budget is in steps
     # chosen on the validation scenes (docs/model_card.md): 3e-4 beat 1e-4 by one query
     lr: float = bounded(3e-4, POSITIVE, "--lr")
