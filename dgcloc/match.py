@@ -197,7 +197,7 @@ def check_detector(matcher: Matcher, features_settings: dict, feature_path: Path
                           f"features are {found} (extract with --detector {wanted}, or choose "
                           "a matcher for them)", feature_path)
     trained = getattr(matcher, "trained_detector", None)
-    if trained is not None and trained != found:
+    if trained is not None and found not in trained.split("+"):
         logger.warning(f"{matcher.name}: these weights were trained on {trained} keypoints, the "
                        f"features are {found}: a zero-shot transfer (docs/model_card.md)")
 

@@ -135,6 +135,43 @@ def test_the_training_v2_branches_differ_only_where_the_model_card_says():
     assert small["outlier_rate"] is None and small["init_weights"] is None
 
 
+def test_weights_record_the_keypoints_they_were_trained_on(tmp_path, caches, caplog):
+    """Weights learn the detector of their SfM/RGB-D samples (synthetic renders have none) and
+    of their start weights; snapshots, best and exported weights record it, and DGC-GNN then
+    warns only on features of another detector."""
+    import logging
+
+    from dgcloc import DEFAULT_WEIGHTS, matchers
+    from dgcloc.match import check_detector
+    from dgcloc.model import read_detector
+    from dgcloc.training.cache_format import read_samples, write_samples
+    from dgcloc.training.trainer import export_weights
+
+    train, val = caches
+    xfeat = tmp_path / "xfeat.h5"
+    write_samples(xfeat, read_samples(train),
+                  {"kind": "sfm", "config": {"extract": {"detector": "xfeat"}}})
+    assert Trainer(config(tmp_path / "syn", caches, val_caches=[])).detector is None
+    assert Trainer(config(tmp_path / "x", caches, train_caches=[str(train), str(xfeat)],
+                          val_caches=[])).detector == "xfeat"
+    trainer = Trainer(config(tmp_path / "mix", caches, train_caches=[str(xfeat)], max_steps=2,
+                             snapshot_every=1, init_weights=str(DEFAULT_WEIGHTS)))
+    assert trainer.detector == "sift+xfeat"
+    trainer.fit(progress=False)
+    run = tmp_path / "mix" / "run"
+    export_weights(run / "last.ckpt", tmp_path / "exported.pt")
+    for weights in (run / "snapshots" / "step-000002.pt", run / "best_weights.pt",
+                    tmp_path / "exported.pt"):
+        assert read_detector(weights) == "sift+xfeat", weights
+    assert read_detector(DEFAULT_WEIGHTS) is None  # the shipped file predates the record
+    matcher = matchers.create("dgcgnn", weights=tmp_path / "exported.pt")
+    assert matcher.trained_detector == "sift+xfeat"
+    with caplog.at_level(logging.WARNING, logger="dgcloc"):
+        for detector in ("sift", "xfeat"):
+            check_detector(matcher, {"config": {"detector": detector}}, xfeat)
+    assert "trained on" not in caplog.text
+
+
 def test_weights_export_gives_the_trained_model(tmp_path, caches):
     """`dgcloc weights export` turns last.ckpt into a file --weights loads (fp32 exact)."""
     trainer = Trainer(config(tmp_path, caches, max_steps=1, val_caches=[]))

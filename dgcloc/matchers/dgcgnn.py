@@ -80,12 +80,14 @@ class DGCGNNMatcher:
     @property
     def trained_detector(self) -> str | None:
         """The keypoints the weights were trained on, where known: the shipped ones and their
-        adaptations are SIFT's (docs/model_card.md); other files do not say."""
+        adaptations are SIFT's (docs/model_card.md); trained files record theirs (``sift``,
+        ``xfeat``, ``sift+xfeat``); older and the authors' files do not say."""
         from .. import DEFAULT_WEIGHTS
+        from ..model import read_detector
 
         if self.conf.weights_path == DEFAULT_WEIGHTS or self.adaptation is not None:
             return "sift"
-        return None
+        return read_detector(self.conf.weights_path)
 
     def describe(self) -> dict:
         """Settings and the weights' content digest (not their path, which may move)."""

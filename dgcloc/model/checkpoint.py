@@ -169,6 +169,18 @@ def read_adaptation(path: str | Path) -> dict | None:
     return None
 
 
+def read_detector(path: str | Path) -> str | None:
+    """The keypoints a dgcloc weights file was trained on (``sift``, ``xfeat``, ``sift+xfeat``);
+    None when the file does not say (older files, the authors' checkpoints)."""
+    ckpt = load_torch_file(Path(path), "weights", WeightsError)
+    if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
+        detector = ckpt.get("detector")
+        if detector is not None and not isinstance(detector, str):
+            raise WeightsError("bad detector record", path)
+        return detector
+    return None
+
+
 def load_matcher(path: str | Path, device: str | torch.device = "cpu") -> DGCGNN:
     """Load a dgcloc weights file or an authors' Lightning checkpoint, in eval mode.
 
@@ -186,13 +198,15 @@ def load_matcher(path: str | Path, device: str | torch.device = "cpu") -> DGCGNN
 
 
 def save_matcher(model: DGCGNN, path: str | Path, half: bool = False,
-                 adaptation: dict[str, str | int] | None = None) -> None:
+                 adaptation: dict[str, str | int] | None = None,
+                 detector: str | None = None) -> None:
     """Write ``model`` in dgcloc's format (loadable with ``torch.load(weights_only=True)``).
 
     ``half`` stores the weight matrices in float16 (half the size, as the shipped weights);
     buffers and scalars stay float32. Loading casts back to float32. ``adaptation`` marks
     weights fine-tuned to one map (``dgcloc adapt``: the map's digest, the steps), which
-    verify with their own rule (:func:`dgcloc.verification.default_for`).
+    verify with their own rule (:func:`dgcloc.verification.default_for`). ``detector`` names
+    the keypoints of the training samples (:func:`read_detector`).
     """
     buffers = {name for name, _ in model.named_buffers()}
 
@@ -210,6 +224,8 @@ def save_matcher(model: DGCGNN, path: str | Path, half: bool = False,
     }
     if adaptation is not None:
         payload["adaptation"] = dict(adaptation)
+    if detector is not None:
+        payload["detector"] = detector
     with atomic_path(Path(path)) as tmp:
         torch.save(payload, tmp)
 

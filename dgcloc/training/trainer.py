@@ -182,6 +182,23 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
+def _trained_detector(train_sets: Sequence, init_weights: str | None) -> str | None:
+    """The keypoints the weights learn from: the detectors of the cached SfM and RGB-D samples
+    (synthetic renders have none) and of the start weights, joined by "+" (None: unknown)."""
+    from ..model import read_detector
+
+    found = {ds.cache.source.get("config", {}).get("extract", {}).get("detector", "sift")
+             for ds in train_sets if isinstance(ds, CachedSampleDataset)
+             and ds.cache.source.get("kind") in ("sfm", "rgbd")}
+    if init_weights is not None:
+        from .. import DEFAULT_WEIGHTS
+
+        start = "sift" if Path(init_weights).resolve() == Path(DEFAULT_WEIGHTS).resolve() \
+            else read_detector(init_weights)
+        found |= set(start.split("+")) if start else set()
+    return "+".join(sorted(found)) or None
+
+
 def export_weights(checkpoint: Path, weights: Path, half: bool = False) -> int:
     """Write a training checkpoint's model as a weights file (what ``--weights`` loads;
     ``half``: float16 storage, as the shipped weights). Returns the checkpoint's step."""
@@ -195,7 +212,7 @@ def export_weights(checkpoint: Path, weights: Path, half: bool = False) -> int:
     except (TypeError, ValueError, RuntimeError) as exc:
         raise DgclocError(f"checkpoint does not fit the model ({first_line(exc)})",
                           checkpoint) from None
-    save_matcher(model.eval(), weights, half=half)
+    save_matcher(model.eval(), weights, half=half, detector=state.get("detector"))
     return int(state["step"])
 
 
@@ -246,6 +263,7 @@ class Trainer:
         self.trainable = _unfrozen(self.model, cfg.freeze)
         self.optimizer = torch.optim.Adam(self.trainable, lr=cfg.lr)
         self.train_sets = self._train_sets()
+        self.detector = _trained_detector(self.train_sets, cfg.init_weights)
         self.val_sets = [CachedSampleDataset(Path(p), (0.0, 1.0), (10, 1024), cfg.seed)
                          for p in cfg.val_caches]
         self.epoch, self.batch_index, self.step = 0, 0, 0
@@ -301,6 +319,7 @@ class Trainer:
             "epoch": self.epoch, "batch_index": self.batch_index, "step": self.step,
             "train_seconds": self.train_seconds, "best_val": self.best_val,
             "history": self.history, "val_history": self.val_history,
+            "detector": self.detector,
         }
 
     def save(self, name: str) -> Path:
@@ -408,7 +427,7 @@ class Trainer:
                     if cfg.snapshot_every and self.step % cfg.snapshot_every == 0 \
                             and self.rank == 0:
                         save_matcher(self.model, self.out / "snapshots" /
-                                     f"step-{self.step:06d}.pt")
+                                     f"step-{self.step:06d}.pt", detector=self.detector)
                 if self.batch_index >= steps_per_epoch:
                     self.end_epoch()
         self.save("last.ckpt")
@@ -432,7 +451,7 @@ class Trainer:
             self.best_val = score
             self.save("best.ckpt")
             if self.rank == 0:
-                save_matcher(self.model, self.out / "best_weights.pt")
+                save_matcher(self.model, self.out / "best_weights.pt", detector=self.detector)
         self.save("last.ckpt")
         self.write_logs()
 
