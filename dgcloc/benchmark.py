@@ -251,7 +251,7 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
             write_pairs(pairs_path, retrieval_pairs(feature_path, list(prepared.queries),
                                                     smap.image_names, topk))
             stages[detector] = (feature_path, smap, pairs_path,
-                                query_extract_time(prepared, out / f"features{suffix}", detector))
+                                query_extract_time(prepared, feature_path, detector))
         return stages[detector]
 
     records = []
@@ -292,15 +292,15 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     return records
 
 
-def query_extract_time(prepared: PreparedScene, stem: Path, detector: str) -> float:
+def query_extract_time(prepared: PreparedScene, feature_path: Path, detector: str) -> float:
     """Seconds per query to extract its features, as a user's query would be: the queries
-    alone, into a scratch file, the detector loaded once. Cached in ``<stem>.time.json`` for
-    the features file's fingerprint."""
-    timing = stem.with_name(f"{stem.name}.time.json")
-    features = features_provenance(stem.with_name(f"{stem.name}.h5")).fingerprint
+    alone, into a scratch file, the detector loaded once. Cached beside ``feature_path``
+    (``.time.json``) for that file's fingerprint."""
+    timing = feature_path.with_suffix(".time.json")
+    features = features_provenance(feature_path).fingerprint
     cached = json.loads(timing.read_text()) if timing.exists() else {}
     if cached.get("features") != features:
-        scratch = stem.with_name(f"{stem.name}-timing.h5")
+        scratch = feature_path.with_name(f"{feature_path.stem}-timing.h5")
         start = time.perf_counter()
         extract_stage.main(prepared.images, scratch, sorted(prepared.queries), detector,
                            overwrite=True, progress=False)

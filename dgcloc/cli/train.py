@@ -50,8 +50,7 @@ def train_data(
                       images=images or (), sfm=sfm or (),
                       megadepth=megadepth, scenes=scene or (), rgbd=rgbd or (),
                       rgbd_format=rgbd_format, pairs=pairs, textures=textures or (),
-                      db_per_query=db_per_query, **({"detector": detector} if kind == "sfm"
-                                                    else {}))
+                      db_per_query=db_per_query, detector=detector)
     console.print(f"samples: {path}")
 
 

@@ -68,7 +68,7 @@ class DGCGNNMatcher:
     def __init__(self, weights: str | Path | None = None, merge: str = "after",
                  threshold: float = MATCH_THRESHOLD, bf16: bool = False, **options):
         from .. import load_matcher
-        from ..model import read_adaptation
+        from ..model import read_adaptation, weights_detector
 
         self.conf = DGCGNNMatcherConfig(
             weights=Path(weights) if weights is not None else None, merge=merge,
@@ -76,18 +76,8 @@ class DGCGNNMatcher:
         )
         self.model = load_matcher(self.conf.weights)
         self.adaptation = read_adaptation(self.conf.weights_path)
-
-    @property
-    def trained_detector(self) -> str | None:
-        """The keypoints the weights were trained on, where known: the shipped ones and their
-        adaptations are SIFT's (docs/model_card.md); trained files record theirs (``sift``,
-        ``xfeat``, ``sift+xfeat``); older and the authors' files do not say."""
-        from .. import DEFAULT_WEIGHTS
-        from ..model import read_detector
-
-        if self.conf.weights_path == DEFAULT_WEIGHTS or self.adaptation is not None:
-            return "sift"
-        return read_detector(self.conf.weights_path)
+        # the keypoints the weights were trained on (``sift+xfeat``…; None: not known)
+        self.trained_detector = weights_detector(self.conf.weights_path)
 
     def describe(self) -> dict:
         """Settings and the weights' content digest (not their path, which may move)."""

@@ -12,7 +12,7 @@ from typing import Any
 
 _EXPORTS = {
     ".checkpoint": ("WeightsError", "import_authors_checkpoint", "load_matcher", "read_adaptation",
-                    "read_detector", "save_matcher"),
+                    "read_detector", "save_matcher", "weights_detector"),
     ".config": ("MATCH_THRESHOLD", "DGCGNNConfig"),
     ".dgcgnn": ("DGCGNN",),
 }

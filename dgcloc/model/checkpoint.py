@@ -157,28 +157,42 @@ def _read(path: Path) -> tuple[DGCGNNConfig, dict[str, Tensor]]:
     return _convert_authors(ckpt, path)
 
 
+def _marks(path: str | Path) -> dict:
+    """The marks of a dgcloc weights file, checked: ``adaptation`` (the map it was adapted to)
+    and ``detector`` (its training keypoints); empty for other files (the authors')."""
+    ckpt = load_torch_file(Path(path), "weights", WeightsError)
+    if not (isinstance(ckpt, dict) and ckpt.get("format") == FORMAT):
+        return {}
+    mark, detector = ckpt.get("adaptation"), ckpt.get("detector")
+    if mark is not None and not (isinstance(mark, dict) and all(
+            isinstance(k, str) and isinstance(v, str | int) for k, v in mark.items())):
+        raise WeightsError("bad adaptation record", path)
+    if detector is not None and not isinstance(detector, str):
+        raise WeightsError("bad detector record", path)
+    return {"adaptation": mark, "detector": detector}
+
+
 def read_adaptation(path: str | Path) -> dict | None:
     """The ``adaptation`` mark of a dgcloc weights file (None: not scene-adapted)."""
-    ckpt = load_torch_file(Path(path), "weights", WeightsError)
-    if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
-        mark = ckpt.get("adaptation")
-        if mark is not None and not (isinstance(mark, dict) and all(
-                isinstance(k, str) and isinstance(v, str | int) for k, v in mark.items())):
-            raise WeightsError("bad adaptation record", path)
-        return mark
-    return None
+    return _marks(path).get("adaptation")
 
 
 def read_detector(path: str | Path) -> str | None:
     """The keypoints a dgcloc weights file was trained on (``sift``, ``xfeat``, ``sift+xfeat``);
     None when the file does not say (older files, the authors' checkpoints)."""
-    ckpt = load_torch_file(Path(path), "weights", WeightsError)
-    if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
-        detector = ckpt.get("detector")
-        if detector is not None and not isinstance(detector, str):
-            raise WeightsError("bad detector record", path)
-        return detector
-    return None
+    return _marks(path).get("detector")
+
+
+def weights_detector(path: str | Path) -> str | None:
+    """The keypoints weights were trained on, where known: the shipped ones and their
+    adaptations are SIFT's (docs/model_card.md); trained files record theirs
+    (:func:`read_detector`); older and the authors' files do not say."""
+    from .. import DEFAULT_WEIGHTS
+
+    if Path(path).resolve() == DEFAULT_WEIGHTS.resolve():
+        return "sift"
+    marks = _marks(path)
+    return "sift" if marks.get("adaptation") is not None else marks.get("detector")
 
 
 def load_matcher(path: str | Path, device: str | torch.device = "cpu") -> DGCGNN:

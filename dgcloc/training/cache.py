@@ -157,6 +157,8 @@ def make_source(
     )
     from .synthetic import KINDS, SyntheticConfig, SyntheticSource, TextureBank
 
+    if detector != "sift" and kind != "sfm":
+        raise DgclocError(f"--detector {detector} is for sfm samples; {kind} samples use SIFT")
     if kind == "sfm":
         extract = replace(TRAIN_EXTRACT, detector=detector)
         config = SfmSampleConfig(db_per_query=db_per_query, outlier_rate=outlier_rate,

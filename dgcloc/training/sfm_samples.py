@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import zipfile
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -341,8 +341,6 @@ def retriangulated_scene(model_dir: Path, image_dir: Path, work_dir: Path,
     """A COLMAP model re-triangulated, poses fixed, on learned keypoints of its registered
     images (``work_dir/features-<detector>.h5``, ``work_dir/model-<detector>``): its points
     then sit on the keypoints the samples are built from. Both are reused when present."""
-    from dataclasses import replace
-
     from .. import features as extract_stage
     from ..retriangulate import retriangulate_model
 

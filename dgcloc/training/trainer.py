@@ -185,17 +185,14 @@ def load_checkpoint(path: Path) -> dict:
 def _trained_detector(train_sets: Sequence, init_weights: str | None) -> str | None:
     """The keypoints the weights learn from: the detectors of the cached SfM and RGB-D samples
     (synthetic renders have none) and of the start weights, joined by "+" (None: unknown)."""
-    from ..model import read_detector
+    from ..model import weights_detector
 
     found = {ds.cache.source.get("config", {}).get("extract", {}).get("detector", "sift")
              for ds in train_sets if isinstance(ds, CachedSampleDataset)
              and ds.cache.source.get("kind") in ("sfm", "rgbd")}
-    if init_weights is not None:
-        from .. import DEFAULT_WEIGHTS
-
-        start = "sift" if Path(init_weights).resolve() == Path(DEFAULT_WEIGHTS).resolve() \
-            else read_detector(init_weights)
-        found |= set(start.split("+")) if start else set()
+    start = None if init_weights is None else weights_detector(init_weights)
+    if start:
+        found |= set(start.split("+"))
     return "+".join(sorted(found)) or None
 
 
