@@ -26,7 +26,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from rich.console import Console
@@ -201,6 +201,20 @@ class QueryRecord:
     # the query's own feature extraction (its run's mean; None in records from before it was
     # measured); map building is offline and not counted
     extract_s: float | None = None
+    # the map this query was localized against, as its matcher needs it: dgcloc's map file,
+    # plus one descriptor per observation for the descriptor matchers (None in older records)
+    map_mb: float | None = None
+
+
+class DetectorInputs(NamedTuple):
+    """What one detector's runs on a prepared scene share."""
+
+    features: Path
+    smap: scene_map.SceneMap
+    pairs: Path
+    extract_s: float  # per query
+    map_mb: float  # the descriptor-free map file
+    descriptor_mb: float  # what one descriptor per observation would add
 
 
 @dataclass
@@ -231,9 +245,9 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     out = Path(out)
     wanted = sorted(set(prepared.db_names) | set(prepared.queries))
     topk = min(TOPK, len(prepared.db_names))
-    stages: dict[str, tuple[Path, scene_map.SceneMap, Path, float]] = {}
+    stages: dict[str, DetectorInputs] = {}
 
-    def inputs(detector: str) -> tuple[Path, scene_map.SceneMap, Path, float]:
+    def inputs(detector: str) -> DetectorInputs:
         if detector not in stages:
             suffix = "" if detector == "sift" else f"-{detector}"
             feature_path = out / f"features{suffix}.h5"
@@ -247,18 +261,23 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
             else:
                 smap = scene_map.main(prepared.db_model, feature_path, map_path,
                                       progress=progress)
+            smap.detector = detector  # maps saved before they recorded it
             pairs_path = out / f"pairs-query{suffix}.txt"
             write_pairs(pairs_path, retrieval_pairs(feature_path, list(prepared.queries),
                                                     smap.image_names, topk))
-            stages[detector] = (feature_path, smap, pairs_path,
-                                query_extract_time(prepared, feature_path, detector))
+            info = smap.info(map_path)
+            stages[detector] = DetectorInputs(
+                feature_path, smap, pairs_path,
+                query_extract_time(prepared, feature_path, detector),
+                info["file_mb"], info["descriptor_map_mb"])
         return stages[detector]
 
     records = []
     for name in matcher_names:
         # "dgcgnn+adapt5min": the dgcgnn matcher with that label's options (adapted weights)
         base, detector = label_parts(name)
-        feature_path, smap, pairs_path, extract_time = inputs(detector)
+        stage = inputs(detector)
+        feature_path, smap, pairs_path = stage.features, stage.smap, stage.pairs
         matcher = matchers.create(base, **(matcher_options or {}).get(name, {}))
         matches_path = out / f"matches-{name}.h5"
         lists = match_stage.topk_lists(read_pairs(pairs_path), prepared.queries, smap, topk)
@@ -287,7 +306,8 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
                     r.name, r.estimate is not None, err.center_error / prepared.depth,
                     err.rotation_deg,
                     None if r.verification is None else r.verification.to_dict(),
-                    r.num_matches, match_time + r.time_s, extract_time))
+                    r.num_matches, match_time + r.time_s, stage.extract_s,
+                    stage.map_mb + (stage.descriptor_mb if matcher.needs_descriptors else 0.0)))
             records.append(run)
     return records
 
@@ -398,6 +418,8 @@ def summarize(run: RunRecord, verify: VerifyConfig) -> dict:
         "time_per_query_s": float(np.mean([q.time_s for q in run.queries])) if n else 0.0,
         "extract_per_query_s": float(np.mean([q.extract_s for q in run.queries]))
         if n and all(q.extract_s is not None for q in run.queries) else float("nan"),
+        "map_mb": float(np.mean([q.map_mb for q in run.queries]))
+        if n and all(q.map_mb is not None for q in run.queries) else float("nan"),
     }
 
 

@@ -51,16 +51,21 @@ def _row(s: dict) -> str:
     recall = " | ".join(_pct(s[f"recall@{a:g},{b:g}"]) for a, b in THRESHOLDS)
     return (f"| {s['scene']} | {s['accepted']}/{s['queries']} | {recall} | {t} / "
             f"{s['median_rotation_deg']:.2f}° | {_pct(s['precision'])} | {s['wrong_accepted']} | "
-            f"{_seconds(s['extract_per_query_s'])} | {s['time_per_query_s']:.2f} s |")
+            f"{_seconds(s['extract_per_query_s'])} | {s['time_per_query_s']:.2f} s | "
+            f"{_megabytes(s['map_mb'])} |")
 
 
 def _seconds(x: float) -> str:
     return "–" if x != x else f"{x:.2f} s"
 
 
+def _megabytes(x: float) -> str:
+    return "–" if x != x else f"{x:.2f} MB"
+
+
 HEADER = ("| scene | accepted | recall (1 %, 2°) | recall (5 %, 10°) | median t (% depth) / R | "
-          "precision | wrong accepted | extract / query | match + PnP / query |\n"
-          "|---|---|---|---|---|---|---|---|---|")
+          "precision | wrong accepted | extract / query | match + PnP / query | map size |\n"
+          "|---|---|---|---|---|---|---|---|---|---|")
 
 
 def tables(records: Sequence[RunRecord]) -> str:
@@ -80,7 +85,7 @@ def tables(records: Sequence[RunRecord]) -> str:
             for label, rule in RULES.items():
                 s = pooled(group, rule)
                 cells = _row(s).split(" | ")
-                out.append(f"| {matcher}, {solver} | {label} | " + " | ".join(cells[1:-2]) + " |")
+                out.append(f"| {matcher}, {solver} | {label} | " + " | ".join(cells[1:-3]) + " |")
         out.append("")
     for matcher, solver in runs:
         for label, rule in RULES.items():

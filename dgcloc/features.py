@@ -37,6 +37,9 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".
 
 
 DETECTORS = ("sift", "xfeat")
+# Bytes of one stored descriptor, as a descriptor-based map keeps it: SIFT's 128 bins as uint8
+# (COLMAP's database), XFeat's 64 values as float16 (hloc's features.h5).
+DESCRIPTOR_BYTES = {"sift": 128, "xfeat": 64 * 2}
 # The settings of each detector (the others' are not recorded, so they cannot tell two files
 # apart); a SIFT file records no detector name, as files from before XFeat did.
 _SETTINGS = {

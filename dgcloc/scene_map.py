@@ -30,7 +30,6 @@ from .provenance import Provenance, file_digest, read_h5, write_h5
 
 MAP_FORMAT = "dgcloc-map"
 MAP_VERSION = 3
-SIFT_DESCRIPTOR_BYTES = 128
 
 
 def _csr(lengths: np.ndarray) -> np.ndarray:
@@ -60,6 +59,7 @@ class SceneMap:
     obs_align_error: np.ndarray  # (O,) float32 px between keypoint and projected point
     n_model_observations: int  # 2D observations in the source model (for the DB-map cost)
     provenance: Provenance | None = None  # what a saved map was built from (saved maps have one)
+    detector: str = "sift"  # the keypoints the observations are tied to (features.DETECTORS)
 
     @property
     def num_points(self) -> int:
@@ -154,10 +154,14 @@ class SceneMap:
             obs_point=new_pt_index[self.obs_point[obs_sel]],
             obs_align_error=self.obs_align_error[obs_sel],
             n_model_observations=int(entry_sel.sum()),
+            detector=self.detector,
         )  # no provenance: this map is not the one that was saved
 
     def info(self, path: Path | None = None) -> dict[str, float]:
-        """Counts and storage; a descriptor-based map would add 128 B per SIFT observation."""
+        """Counts and storage; a descriptor-based map would add one descriptor per observation
+        of the source model (``features.DESCRIPTOR_BYTES``)."""
+        from .features import DESCRIPTOR_BYTES
+
         stats = {
             "points": self.num_points,
             "database_images": self.num_images,
@@ -169,7 +173,9 @@ class SceneMap:
             "median_align_error_px": float(np.median(self.obs_align_error))
             if len(self.obs_align_error)
             else 0.0,
-            "descriptor_map_mb": self.n_model_observations * SIFT_DESCRIPTOR_BYTES / 2**20,
+            "descriptor_bytes": DESCRIPTOR_BYTES[self.detector],
+            "descriptor_map_mb": self.n_model_observations * DESCRIPTOR_BYTES[self.detector]
+            / 2**20,
         }
         if path is not None:
             stats["file_mb"] = Path(path).stat().st_size / 2**20
@@ -185,6 +191,7 @@ class SceneMap:
             fd.attrs["format"] = MAP_FORMAT
             fd.attrs["version"] = MAP_VERSION
             fd.attrs["n_model_observations"] = self.n_model_observations
+            fd.attrs["detector"] = self.detector
             pts = fd.create_group("points3D")
             pts["ids"] = self.point_ids
             pts["xyz"] = self.xyz
@@ -234,6 +241,7 @@ class SceneMap:
                     obs_align_error=img["obs_align_error"][()],
                     n_model_observations=int(fd.attrs["n_model_observations"]),
                     provenance=provenance,
+                    detector=str(fd.attrs.get("detector", "sift")),  # maps before XFeat: SIFT
                 )
             except (KeyError, ValueError) as err:
                 raise DgclocError(f"corrupt map file ({err})", path) from None
@@ -409,7 +417,9 @@ def map_of_model(rec: pycolmap.Reconstruction, feature_path: Path, exclude: Iter
 
     retriangulated = retriangulate_model(rec, feature_path, detector, sorted(set(exclude)),
                                          Path(work_dir) / f"model-{detector}", progress=progress)
-    return build_map(retriangulated, feature_path, (), progress, max_align_px)
+    scene_map = build_map(retriangulated, feature_path, (), progress, max_align_px)
+    scene_map.detector = detector
+    return scene_map
 
 
 def model_digest(model_dir: Path) -> str:

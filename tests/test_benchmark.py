@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from dgcloc import benchmark
+from dgcloc import benchmark, scene_map
 from dgcloc.benchmark import QueryRecord, RunRecord, merge_folds, select_scenes, summarize
 from dgcloc.errors import DgclocError
 from dgcloc.scene_map import read_model
@@ -103,7 +103,14 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert {s["output"] for s in summary} == {"verified (default)", "every pose"}
     assert all(s["extract_per_query_s"] > 0 for s in summary)
-    assert "| extract / query | match + PnP / query |" in md.read_text()
+    assert "| extract / query | match + PnP / query | map size |" in md.read_text()
+    for record in records:  # descriptor matchers: the map file plus 128 B per observation
+        suffix = "" if record.matcher == "sift-nn" else "-xfeat"
+        smap = scene_map.SceneMap.load(run / f"map{suffix}.h5")
+        assert smap.detector == ("sift" if record.matcher == "sift-nn" else "xfeat")
+        expected = ((run / f"map{suffix}.h5").stat().st_size
+                    + smap.n_model_observations * 128) / 2**20
+        assert record.queries[0].map_mb == pytest.approx(expected)
 
 
 def test_adaptation_budgets_and_labels():

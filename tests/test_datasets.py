@@ -261,7 +261,7 @@ def test_depth_route_on_xfeat_keypoints_with_lighterglue(tmp_path):
     feature_path = tmp_path / "features.h5"
     assert features.detector_of(features_provenance(feature_path).settings) == "xfeat"
     smap = inputs.scene_map
-    assert smap.num_points > 500
+    assert smap.num_points > 500 and smap.detector == "xfeat"
     for i, name in enumerate(smap.image_names):
         feats = read_features(feature_path, name, with_descriptors=False)
         kp_idx, pt_idx = smap.observations(i)
@@ -269,6 +269,7 @@ def test_depth_route_on_xfeat_keypoints_with_lighterglue(tmp_path):
         assert np.abs(proj - feats.keypoints[kp_idx]).max() < 1e-6
     report = json.loads(out.report.read_text())
     assert any("keypoints: xfeat" in n and "SIFT-1024" in n for n in report["notes"])
+    assert report["extra"]["map"]["descriptor_bytes"] == 128  # 64 XFeat values as float16
     assert [r.name for r in out.results] == list(inputs.queries)
 
 

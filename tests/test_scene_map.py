@@ -35,6 +35,18 @@ def test_map_h5_round_trip(tmp_path):
         np.testing.assert_array_equal(getattr(back, field), getattr(m, field))
     assert back.image_names == m.image_names and back.cameras == m.cameras
     assert back.info()["points"] == 4
+    assert back.detector == "sift" and back.without_images(["a"]).detector == "sift"
+
+
+def test_the_map_records_its_keypoints_and_their_descriptor_cost(tmp_path):
+    m = toy_map()
+    m.detector = "xfeat"
+    m.save(tmp_path / "map.h5")
+    back = SceneMap.load(tmp_path / "map.h5")
+    assert back.detector == "xfeat" and back.without_images(["a"]).detector == "xfeat"
+    info = back.info(tmp_path / "map.h5")
+    assert info["descriptor_bytes"] == features.DESCRIPTOR_BYTES["xfeat"] == 64 * 2
+    assert info["descriptor_map_mb"] == back.n_model_observations * 128 / 2**20
 
 
 def test_mutual_nearest_neighbours():

@@ -123,8 +123,8 @@ def _print_map_info(smap, path: Path) -> None:
     console.print(
         f"  storage: {info['file_mb']:.2f} MB on disk (points xyz+rgb "
         f"{info['points_xyz_rgb_mb']:.2f} MB); a descriptor-based map would add "
-        f"{info['descriptor_map_mb']:.2f} MB ({info['model_observations']} SIFT observations "
-        "x 128 B)"
+        f"{info['descriptor_map_mb']:.2f} MB ({info['model_observations']} {smap.detector} "
+        f"observations x {info['descriptor_bytes']} B)"
     )
 
 

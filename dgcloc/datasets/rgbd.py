@@ -46,8 +46,9 @@ import numpy as np
 from rich.progress import track
 
 from ..errors import DgclocError
+from ..features import detector_of
 from ..geometry import Camera, Rigid3d
-from ..io.features import read_features
+from ..io.features import features_provenance, read_features
 from ..scene_map import SceneMap
 from .model_arrays import ModelArrays
 
@@ -272,6 +273,7 @@ def build_depth_map(
         obs_point=np.arange(n_points, dtype=np.int64),
         obs_align_error=np.zeros(n_points, np.float32),
         n_model_observations=n_points,
+        detector=detector_of(features_provenance(feature_path).settings),
     )
 
 

@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 
 import torch
+from outlier_auc import SHARED, by_outlier_rate, real_pairs
 from rich.console import Console
 
 from dgcloc import demo, evaluate_matching
@@ -30,10 +31,6 @@ from dgcloc.pipeline import RunConfig, run_scene, scene_from_dataset
 from dgcloc.pnp import confs
 from dgcloc.training.cache import main as build_cache
 from dgcloc.training.cache_format import read_samples
-from dgcloc.training.sfm_samples import SfmSampleConfig, SfmScene, SfmSource
-
-SHARED = Path(__file__).resolve().parents[3] / "shared"
-VAL_SET = "vggsfm_british_museum"  # held out: never trained on (build_data.py)
 
 
 def main(weights: Path, out: Path, data: Path) -> dict:
@@ -70,24 +67,7 @@ def main(weights: Path, out: Path, data: Path) -> dict:
     results["localization"]["Sacré-Cœur LOO, SIFT baseline"] = _summary(
         json.loads(outputs["sift-nn:json"].read_text()))
 
-    all_bm = data / "british_museum_all_pairs.h5"
-    if not all_bm.exists():
-        build_cache("sfm", all_bm, seed=0, images=[SHARED / "data/train" / VAL_SET / "images"],
-                    db_per_query=10, min_partners=1, work_dir=data / "val_sfm-sfm",
-                    progress=False)
-    scene = SfmScene.from_colmap(out / "demo_sift" / "sfm" / "model", demo.DEMO_IMAGES)
-    source = SfmSource([scene], SfmSampleConfig(min_partners=1, db_per_query=5))
-    real = {"british_museum SfM pairs": read_samples(all_bm),
-            "Sacré-Cœur SfM pairs": [x for i in range(len(source))
-                                     if (x := source.sample(i, 0)) is not None]}
-    for label, pairs in real.items():
-        for rate in (0.5, 0.8, 1.0):
-            controlled = evaluate_matching.with_outlier_rate(pairs, rate)
-            rows = [evaluate_matching.evaluate(m, controlled, fn) for m, fn in fns.items()]
-            results["matching"][f"{label}, ≤{rate:.0%} outliers"] = {
-                "table": evaluate_matching.markdown_table(rows),
-                "rows": [r.to_dict() for r in rows],
-            }
+    results["matching"].update(by_outlier_rate(fns, real_pairs(data, out)))
 
     root = Path(tempfile.mkdtemp())
     (root / "stairs").symlink_to(SHARED / "data/real/7scenes_stairs_kapture")
