@@ -490,11 +490,9 @@ def main(
                           f"{n_q} {'query' if n_q == 1 else 'queries'}, {n_db} db images, "
                           f"depth {prepared.depth:.3g}")
             run_dir = output / "runs" / scene.name / f"fold{fold}"
-            options = dict(matcher_options or {})
-            if budgets:
-                options.update(adapted_matchers(prepared, run_dir, budgets,
-                                                adapt_recipe or AdaptConfig(), progress))
-            names = [*matcher_names, *(k for k in options if "+" in k)]
-            records += run_scene(prepared, run_dir, names, solvers, options, progress)
+            adapted = adapted_matchers(prepared, run_dir, budgets,
+                                       adapt_recipe or AdaptConfig(), progress) if budgets else {}
+            records += run_scene(prepared, run_dir, [*matcher_names, *adapted], solvers,
+                                 {**(matcher_options or {}), **adapted}, progress)
             save_records(output / "records.json", records)
     return write_report(merge_folds(records), output, console=console)

@@ -21,6 +21,7 @@ from rich.progress import track
 
 from .errors import DgclocError
 from .evaluation import check_gt_coverage, evaluate_poses
+from .features import detector_of
 from .geometry import Camera
 from .io.atomic import write_text_atomic
 from .io.features import Features, check_image_size, read_features
@@ -104,7 +105,8 @@ def localize_all(
     features_prov, smap = load_inputs(feature_path, map_path)
     matches_prov = read_h5_file(matches_path, "match")
     matcher = matches_prov.settings.get("matcher", {})
-    verify = verify or default_for(matcher.get("name", ""), "adapted_to_map" in matcher)
+    verify = verify or default_for(matcher.get("name", ""), "adapted_to_map" in matcher,
+                                   detector_of(features_prov.settings))
     require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
     where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
     require_input(matches_prov, matches_path, "map", smap.provenance, where)

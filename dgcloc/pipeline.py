@@ -296,7 +296,8 @@ def run_scene(
     timings["match"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    verify = conf.verify or default_for(conf.matcher, "adapted_to_map" in matcher.describe())
+    verify = conf.verify or default_for(conf.matcher, "adapted_to_map" in matcher.describe(),
+                                        conf.detector)
     results, inputs = localize_all(feature_path, smap, matches_path, query_cams, conf.pnp,
                                    progress, verify)
     poses_path, log_path = write_pose_outputs(workdir / layout.POSES, results, conf.pnp,

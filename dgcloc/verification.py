@@ -57,28 +57,50 @@ class VerifyConfig:
 # the grid's loosest: PnP's own four inliers. Weights adapted to the map (dgcloc adapt) give
 # their wrong poses more inliers (up to 65 on the validation scenes), so inlier counts do not
 # separate them; a rival pose with more than 0.4 of the inliers does (every wrong one there
-# has a rival ratio of 0.48 or more; docs/model_card.md "Scene adaptation").
+# has a rival ratio of 0.48 or more; docs/model_card.md "Scene adaptation"). On XFeat keypoints
+# (docs/localization_benchmark.md, "Learned keypoints"): DGC-GNN's wrong poses have up to ~100
+# inliers but rivals of more than 0.3 of them; XFeat-NN's one wrong pose a rival above 0.6;
+# LighterGlue keeps the strict class default, which the grid ties with.
 DEFAULTS: dict[str, VerifyConfig] = {
     "dgcgnn": VerifyConfig(min_inliers=60, min_coverage=0.0, max_rival_ratio=1.0),
     "sift-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=1.0),
     "dgcgnn+adapt": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=0.4),
+    "dgcgnn@xfeat": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=0.3),
+    "xfeat-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=0.6),
 }
 
 
 ADAPTED = "+adapt"  # benchmark labels of scene-adapted weights: dgcgnn+adapt5min, …
 
 
-def rule_family(matcher: str, adapted: bool = False) -> str:
+def rule_family(matcher: str, adapted: bool = False, detector: str | None = None) -> str:
     """The key of :data:`DEFAULTS` a matcher's poses verify with: ``dgcgnn+adapt`` for weights
     adapted to the map (``adapted``, or a benchmark label such as ``dgcgnn+adapt5min``), whose
-    wrong poses carry more inliers than the shipped weights' (docs/model_card.md)."""
+    wrong poses carry more inliers than the shipped weights' (docs/model_card.md);
+    ``dgcgnn@xfeat`` for a descriptor-free matcher on keypoints other than SIFT (``detector``,
+    or a benchmark label such as ``dgcgnn@xfeat``), whose wrong poses differ too."""
     base = matcher.split("+")[0]
-    return base + ADAPTED if adapted or ADAPTED in matcher else base
+    if adapted or ADAPTED in matcher:
+        return base.split("@")[0] + ADAPTED
+    if detector is not None and "@" not in base and detector != _native_detector(base):
+        return f"{base}@{detector}"
+    return base
 
 
-def default_for(matcher: str, adapted: bool = False) -> VerifyConfig:
-    """The verification rule of a matcher (the strict class default for one not tuned)."""
-    return DEFAULTS.get(rule_family(matcher, adapted), VerifyConfig())
+def _native_detector(matcher: str) -> str:
+    from . import matchers
+    from .errors import DgclocError
+
+    try:
+        return matchers.required_detector(matcher) or "sift"
+    except DgclocError:  # an unknown matcher gets the strict rule anyway
+        return "sift"
+
+
+def default_for(matcher: str, adapted: bool = False, detector: str | None = None) -> VerifyConfig:
+    """The verification rule of a matcher on ``detector``'s keypoints (default: its own; the
+    strict class default for a combination not tuned)."""
+    return DEFAULTS.get(rule_family(matcher, adapted, detector), VerifyConfig())
 
 
 @dataclass(frozen=True)

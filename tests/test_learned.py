@@ -73,8 +73,8 @@ def test_learned_matchers_find_matches_between_real_photos(xfeat_file, photos):
 def test_lighterglue_early_stopping_is_per_matcher(xfeat_file, photos):
     """Two matchers share the network; each runs with its own depth_confidence."""
     query, db = views(xfeat_file, photos)
-    early = matchers.create("lighterglue", depth_confidence=0.9)
-    full = matchers.create("lighterglue")
+    early = matchers.create("lighterglue")  # the default: 0.9, chosen on validation scenes
+    full = matchers.create("lighterglue", depth_confidence=-1)
     assert early.model is full.model
     assert early.describe()["depth_confidence"] == 0.9
     stops = []

@@ -135,6 +135,20 @@ def test_the_training_v2_branches_differ_only_where_the_model_card_says():
     assert small["outlier_rate"] is None and small["init_weights"] is None
 
 
+def test_the_mixed_keypoint_recipe_is_the_shipped_fine_tune_on_sift_and_xfeat_pairs():
+    """pipelines/xfeat_model/mixed.json: the shipped weights fine-tuned with the shipped
+    recipe's last phase on SIFT and XFeat SfM pairs side by side (GeoMix-style mixing)."""
+    root = Path(__file__).resolve().parents[1] / "pipelines"
+    tune = asdict(TrainConfig.from_file(root / "shipped_model" / "finetune.json"))
+    mixed = asdict(TrainConfig.from_file(root / "xfeat_model" / "mixed.json"))
+    assert {k for k in tune if tune[k] != mixed[k]} == {
+        "output", "train_caches", "val_caches", "init_weights", "num_threads", "snapshot_every"}
+    assert mixed["init_weights"] == "dgcloc/weights/dgcgnn_dgcloc.pt"
+    names = [Path(c).name for c in mixed["train_caches"]]
+    assert names[:2] == ["train_sfm.h5", "train_sfm_xfeat.h5"]
+    assert names[2:] == [Path(c).name for c in tune["train_caches"][1:]]
+
+
 def test_weights_record_the_keypoints_they_were_trained_on(tmp_path, caches, caplog):
     """Weights learn the detector of their SfM/RGB-D samples (synthetic renders have none) and
     of their start weights; snapshots, best and exported weights record it, and DGC-GNN then

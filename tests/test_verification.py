@@ -128,3 +128,16 @@ def test_adapted_weights_have_their_own_rule():
     assert default_for("dgcgnn") == DEFAULTS["dgcgnn"]
     assert default_for("sift-nn", adapted=True) == VerifyConfig()
     assert default_for("unknown") == VerifyConfig()
+
+
+def test_the_rule_follows_the_keypoints_a_descriptor_free_matcher_ran_on():
+    """DGC-GNN on XFeat keypoints verifies with its own rule, named by the benchmark label or
+    by the features' detector; matchers on their own keypoints keep theirs."""
+    on_xfeat = DEFAULTS["dgcgnn@xfeat"]
+    assert default_for("dgcgnn@xfeat") == default_for("dgcgnn", detector="xfeat") == on_xfeat
+    assert default_for("dgcgnn", detector="sift") == DEFAULTS["dgcgnn"]
+    assert default_for("xfeat-nn", detector="xfeat") == DEFAULTS["xfeat-nn"]
+    assert default_for("lighterglue", detector="xfeat") == VerifyConfig()  # not tuned: strict
+    assert default_for("lighterglue+dc95") == default_for("lighterglue")
+    assert default_for("dgcgnn@xfeat+adapt5min") == DEFAULTS["dgcgnn+adapt"]
+    assert default_for("dgcgnn", detector="disk") == VerifyConfig()  # never tuned

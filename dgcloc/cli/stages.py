@@ -346,8 +346,12 @@ def localize(
                  "iterations": iterations, "confidence": confidence, "seed": seed}
     options = matcher_options(matcher, weights, merge, match_threshold, bf16)
 
-    def verify_conf(matches: Path | None = None):
-        return _verify(matcher, _adapted(weights, matches, adapt_minutes), verify,
+    def verify_conf(matches: Path | None = None, keypoints: str | None = None):
+        """The rule for this matcher on these keypoints (default: the run's detector)."""
+        from .. import matchers
+
+        keypoints = keypoints or detector or matchers.required_detector(matcher) or "sift"
+        return _verify(matcher, _adapted(weights, matches, adapt_minutes), keypoints, verify,
                        min_inliers, min_coverage, max_rival_ratio)
 
     verify_conf()  # bad thresholds are refused before any work
@@ -384,12 +388,15 @@ def localize(
             raise DgclocError(f"{whole_run[0]} is for the whole run; with --matches, give "
                               "--queries, --features, --map (and --gt)")
         from .. import localize as localize_stage
+        from ..features import detector_of
+        from ..io.features import features_provenance
 
+        feature_path = in_workdir(features, workdir, layout.FEATURES, "--features")
+        keypoints = detector_of(features_provenance(feature_path).settings)
         localize_stage.main(
-            in_workdir(features, workdir, layout.FEATURES, "--features"),
-            in_workdir(map_path, workdir, layout.MAP, "--map"), matches,
+            feature_path, in_workdir(map_path, workdir, layout.MAP, "--map"), matches,
             output_path or layout.poses_for_matches(matches, workdir), queries, pnp,
-            verify_conf(matches), gt, units, console=console)
+            verify_conf(matches, keypoints), gt, units, console=console)
         return
     if output_path is not None:
         raise DgclocError("--output is for stage mode (--matches); a whole run writes into "
@@ -424,9 +431,9 @@ def _adapted(weights: Path | None, matches: Path | None, adapt_minutes: float | 
     return False
 
 
-def _verify(matcher: str, adapted: bool, enabled: bool, min_inliers: int | None,
+def _verify(matcher: str, adapted: bool, detector: str, enabled: bool, min_inliers: int | None,
             min_coverage: float | None, max_rival_ratio: float | None):
-    """The matcher's verification rule with the thresholds the user gave."""
+    """The matcher's verification rule on these keypoints, with the thresholds the user gave."""
     from dataclasses import replace
 
     from ..verification import default_for
@@ -436,7 +443,7 @@ def _verify(matcher: str, adapted: bool, enabled: bool, min_inliers: int | None,
     if given and not enabled:
         raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio are "
                           "verification thresholds; they cannot be given with --no-verify")
-    return replace(default_for(matcher, adapted), enabled=enabled, **given)
+    return replace(default_for(matcher, adapted, detector), enabled=enabled, **given)
 
 
 def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk, overrides,

@@ -66,8 +66,10 @@ class XFeatNNMatcher:
 class LighterGlueConfig:
     min_confidence: float = bounded(0.1, UNIT_INTERVAL, "--min-confidence")  # the wheel's
     # LightGlue's early stopping: a pair stops after the layer where this fraction of its
-    # points is confident (the checkpoint trains the confidence heads); -1: all 6 layers
-    depth_confidence: float = bounded(-1.0, Bounds(low=-1, high=1), "--depth-confidence")
+    # points is confident (the checkpoint trains the confidence heads); -1: all 6 layers.
+    # 0.9 on the validation scenes: the same queries within (1 %, 2°) as -1 with both
+    # solvers, 10-30 % less matching time (docs/localization_benchmark.md)
+    depth_confidence: float = bounded(0.9, Bounds(low=-1, high=1), "--depth-confidence")
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -79,7 +81,7 @@ class LighterGlueMatcher:
     needs_descriptors = True
     detector = "xfeat"
 
-    def __init__(self, min_confidence: float = 0.1, depth_confidence: float = -1.0):
+    def __init__(self, min_confidence: float = 0.1, depth_confidence: float = 0.9):
         from ..learned import lighterglue_model
 
         self.conf = LighterGlueConfig(min_confidence, depth_confidence)
