@@ -39,11 +39,16 @@ from .geometry import Camera, Rigid3d, camera_center
 from .io.features import Features, read_features_many
 from .options import COUNT, NON_NEGATIVE_INT, POSITIVE, bounded, check_fields
 
-# The matcher that pairs database images for each detector (2D-2D, same as 2D-3D's).
-PAIR_MATCHER = {"xfeat": "lighterglue", "sift": "sift-nn"}
-# Changes when the same inputs would triangulate differently (2: track refinement), so maps
-# of learned keypoints are rebuilt rather than reused.
-RETRIANGULATION_VERSION = 2
+# The matcher that pairs database images for each detector (2D-2D, same as 2D-3D's), with its
+# options pinned: mapping is offline, so LighterGlue runs all its layers whatever early
+# stopping localization uses, and a change of a matcher's default cannot change the maps.
+PAIR_MATCHER: dict[str, tuple[str, dict]] = {
+    "xfeat": ("lighterglue", {"depth_confidence": -1.0}),
+    "sift": ("sift-nn", {}),
+}
+# Changes when the same inputs would triangulate differently (2: track refinement, 3: the pair
+# matcher's options pinned and recorded), so maps of learned keypoints are rebuilt, not reused.
+RETRIANGULATION_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -61,7 +66,8 @@ class TriangulationConfig:
 
 def retriangulation_settings(conf: TriangulationConfig = TriangulationConfig()) -> dict:
     """What a re-triangulated map depends on besides its inputs (recorded in its provenance)."""
-    return {"version": RETRIANGULATION_VERSION, **asdict(conf)}
+    return {"version": RETRIANGULATION_VERSION, **asdict(conf),
+            "pair_matchers": {d: [name, options] for d, (name, options) in PAIR_MATCHER.items()}}
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -132,7 +138,8 @@ def retriangulate(rec: pycolmap.Reconstruction, feature_path: Path, detector: st
     feats = read_features_many(feature_path, names)
     offsets = np.cumsum([0] + [len(feats[n]) for n in names])
     bearings = {n: cameras[index[n]].bearings(feats[n].keypoints) for n in names}
-    matcher = matchers.create(PAIR_MATCHER[detector])
+    name, options = PAIR_MATCHER[detector]
+    matcher = matchers.create(name, **options)
     todo = sorted({tuple(sorted((a, b))) for a in names for b in pairs[a]
                    if b in index and b != a})
     edges = []

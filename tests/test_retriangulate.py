@@ -111,3 +111,6 @@ def test_maps_of_learned_keypoints_record_how_they_were_triangulated():
     xfeat = map_provenance({"model": "m"}, features("xfeat"))
     assert xfeat.settings["retriangulation"]["version"] == RETRIANGULATION_VERSION
     assert xfeat.settings["retriangulation"]["refine_rounds"] == 3
+    # the tracks come from full-depth LighterGlue, whatever localization's early stopping
+    assert xfeat.settings["retriangulation"]["pair_matchers"]["xfeat"] == [
+        "lighterglue", {"depth_confidence": -1.0}]
