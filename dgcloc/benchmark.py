@@ -233,7 +233,7 @@ def label_parts(label: str) -> tuple[str, str]:
     """(matcher, detector) of a run label: ``dgcgnn``, ``dgcgnn@xfeat`` (DGC-GNN on XFeat
     keypoints), ``dgcgnn+adapt5min`` (adapted weights), ``lighterglue`` (its own detector)."""
     base, _, detector = label.split("+")[0].partition("@")
-    return base, detector or matchers.required_detector(base) or "sift"
+    return base, detector or matchers.native_detector(base)
 
 
 def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
@@ -261,7 +261,6 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
             else:
                 smap = scene_map.main(prepared.db_model, feature_path, map_path,
                                       progress=progress)
-            smap.detector = detector  # maps saved before they recorded it
             pairs_path = out / f"pairs-query{suffix}.txt"
             write_pairs(pairs_path, retrieval_pairs(feature_path, list(prepared.queries),
                                                     smap.image_names, topk))

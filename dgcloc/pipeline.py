@@ -72,7 +72,7 @@ class RunConfig:
                               f"--matcher {self.matcher}")
         needed = matchers.required_detector(self.matcher)
         if self.detector is None:
-            self.detector = needed or "sift"
+            self.detector = matchers.native_detector(self.matcher)
         extract_stage.ExtractConfig(detector=self.detector)  # an unknown one is refused now
         if needed is not None and needed != self.detector:
             raise DgclocError(f"--matcher {self.matcher} matches {needed} descriptors; it "

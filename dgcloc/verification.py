@@ -92,7 +92,7 @@ def _native_detector(matcher: str) -> str:
     from .errors import DgclocError
 
     try:
-        return matchers.required_detector(matcher) or "sift"
+        return matchers.native_detector(matcher)
     except DgclocError:  # an unknown matcher gets the strict rule anyway
         return "sift"
 

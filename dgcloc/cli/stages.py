@@ -350,7 +350,7 @@ def localize(
         """The rule for this matcher on these keypoints (default: the run's detector)."""
         from .. import matchers
 
-        keypoints = keypoints or detector or matchers.required_detector(matcher) or "sift"
+        keypoints = keypoints or detector or matchers.native_detector(matcher)
         return _verify(matcher, _adapted(weights, matches, adapt_minutes), keypoints, verify,
                        min_inliers, min_coverage, max_rival_ratio)
 

@@ -50,6 +50,11 @@ def required_detector(name: str) -> str | None:
     return getattr(_factory(name), "detector", None)
 
 
+def native_detector(name: str) -> str:
+    """The keypoints a matcher runs on unless told otherwise: its descriptors', else SIFT."""
+    return required_detector(name) or "sift"
+
+
 __all__ = [
     "DatabaseView",
     "Matcher",
@@ -59,5 +64,6 @@ __all__ = [
     "create",
     "merge_matches",
     "register",
+    "native_detector",
     "required_detector",
 ]
