@@ -285,6 +285,11 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
         timing = out / f"matches-{name}.time.json"
         if existing_fingerprint(matches_path, "match") != expected.fingerprint \
                 or not timing.exists():
+            warm_up = out / f"matches-{name}-warmup.h5"  # weights loaded, kernels prepared
+            first = dict(list(prepared.queries.items())[:1])
+            match_stage.main(feature_path, smap, lists, first, warm_up, matcher, topk,
+                             progress=False)
+            warm_up.unlink()
             start = time.perf_counter()
             match_stage.main(feature_path, smap, lists, prepared.queries, matches_path,
                              matcher, topk, progress=progress)
@@ -313,16 +318,19 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
 
 def query_extract_time(prepared: PreparedScene, feature_path: Path, detector: str) -> float:
     """Seconds per query to extract its features, as a user's query would be: the queries
-    alone, into a scratch file, the detector loaded once. Cached beside ``feature_path``
-    (``.time.json``) for that file's fingerprint."""
+    alone, into a scratch file, after one untimed run that loads the detector. Cached beside
+    ``feature_path`` (``.time.json``) for that file's fingerprint."""
     timing = feature_path.with_suffix(".time.json")
     features = features_provenance(feature_path).fingerprint
     cached = json.loads(timing.read_text()) if timing.exists() else {}
     if cached.get("features") != features:
         scratch = feature_path.with_name(f"{feature_path.stem}-timing.h5")
+        queries = sorted(prepared.queries)
+        extract_stage.main(prepared.images, scratch, queries[:1], detector, overwrite=True,
+                           progress=False)  # the detector loaded and run once, untimed
         start = time.perf_counter()
-        extract_stage.main(prepared.images, scratch, sorted(prepared.queries), detector,
-                           overwrite=True, progress=False)
+        extract_stage.main(prepared.images, scratch, queries, detector, overwrite=True,
+                           progress=False)
         cached = {"features": features,
                   "extract_per_query_s": (time.perf_counter() - start) / len(prepared.queries)}
         scratch.unlink()

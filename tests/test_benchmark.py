@@ -96,7 +96,8 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
         assert best.verification["num_inliers"] > 20
         assert all(q.extract_s > 0 for q in record.queries)  # the query's own extraction
     run = tmp_path / "runs" / "et" / "fold0"
-    assert not list(run.glob("*-timing.h5"))  # the timing's scratch file is gone
+    assert not list(run.glob("*-timing.h5"))  # the timing's scratch files are gone
+    assert not list(run.glob("*-warmup.h5"))
     assert (run / "features-xfeat.h5").exists() and (run / "model-xfeat").is_dir()
     made = (run / "map-xfeat.h5").stat().st_mtime_ns
     benchmark.main(shared, tmp_path, ["et"], matcher_names=["lighterglue"], solvers=["opencv"],
