@@ -37,6 +37,7 @@ def query_view(name: str, features: Features, camera: Camera) -> QueryView:
         colors=features.colors,
         descriptors=features.descriptors,
         image_size=features.image_size,
+        scores=features.scores,
     )
 
 

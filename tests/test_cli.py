@@ -102,6 +102,17 @@ def test_match_query_missing_from_features(workdir):
     assert not (workdir / "matches-sift-nn.h5").exists()
 
 
+def test_matcher_options_belong_to_their_matcher(workdir):
+    result = dgcloc("match", "--workdir", workdir, "--max-db-images", 5)
+    assert_clean_error(result, "--max-db-images is a LighterGlue option", "for sift-nn")
+    result = dgcloc("localize", "--workdir", workdir, "--matcher", "lighterglue",
+                    "--max-query-keypoints", 0)
+    assert_clean_error(result, "--max-query-keypoints must be an integer ≥ 1")
+    result = dgcloc("match", "--workdir", workdir, "--matcher", "lighterglue", "--bf16")
+    assert_clean_error(result, "--bf16 is a DGC-GNN option")
+    assert not list(workdir.glob("matches-*.h5"))
+
+
 @pytest.mark.parametrize(
     "which, text, msg",
     [

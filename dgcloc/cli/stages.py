@@ -18,6 +18,8 @@ from .common import (
     Bf16,
     Detector,
     MatchThreshold,
+    MaxDbImages,
+    MaxQueryKeypoints,
     Merge,
     OptWorkdir,
     Weights,
@@ -196,6 +198,8 @@ def match(
     merge: Merge = "after",
     match_threshold: MatchThreshold = MATCH_THRESHOLD,
     bf16: Bf16 = False,
+    max_query_keypoints: MaxQueryKeypoints = None,
+    max_db_images: MaxDbImages = None,
 ):
     """2D-3D matches of each query against the points of its top-k db images."""
     from .. import match as match_stage
@@ -204,7 +208,8 @@ def match(
 
     check_count("--topk", topk)
     path = output(output_path, workdir, layout.matches(matcher))
-    options = matcher_options(matcher, weights, merge, match_threshold, bf16)
+    options = matcher_options(matcher, weights, merge, match_threshold, bf16,
+                              max_query_keypoints, max_db_images)
     pair_file = in_workdir(pairs_path, workdir, layout.QUERY_PAIRS, "--pairs")
     feature_path = in_workdir(features, workdir, layout.FEATURES, "--features")
     map_file = in_workdir(map_path, workdir, layout.MAP, "--map")
@@ -284,6 +289,8 @@ def localize(
     merge: Merge = "after",
     match_threshold: MatchThreshold = MATCH_THRESHOLD,
     bf16: Bf16 = False,
+    max_query_keypoints: MaxQueryKeypoints = None,
+    max_db_images: MaxDbImages = None,
     solver: Annotated[
         str | None, typer.Option(help="opencv | pycolmap (default: opencv).")
     ] = None,
@@ -344,7 +351,8 @@ def localize(
     # The PnP options default to None: an option not given keeps the preset's value.
     overrides = {"solver": solver, "method": method, "max_error_px": max_error_px,
                  "iterations": iterations, "confidence": confidence, "seed": seed}
-    options = matcher_options(matcher, weights, merge, match_threshold, bf16)
+    options = matcher_options(matcher, weights, merge, match_threshold, bf16,
+                              max_query_keypoints, max_db_images)
 
     def verify_conf(matches: Path | None = None, keypoints: str | None = None):
         """The rule for this matcher on these keypoints (default: the run's detector)."""

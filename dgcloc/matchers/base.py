@@ -19,6 +19,7 @@ class QueryView:
     colors: np.ndarray  # (N, 3) uint8 RGB
     descriptors: np.ndarray | None  # (N, D): SIFT 128, XFeat 64
     image_size: tuple[int, int] | None = None  # (width, height)
+    scores: np.ndarray | None = None  # (N,) detector scores, higher = stronger
 
 
 @dataclass

@@ -14,9 +14,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..learned import require_xfeat
-from ..options import UNIT_INTERVAL, Bounds, bounded, check_fields
+from ..options import COUNT, UNIT_INTERVAL, Bounds, bounded, check_fields
 from . import register
-from .base import DatabaseView, Matches2D3D, QueryView, match_each
+from .base import DatabaseView, Matches2D3D, QueryView, match_each, merge_matches
 
 
 @dataclass(frozen=True)
@@ -70,9 +70,26 @@ class LighterGlueConfig:
     # 0.9 on the validation scenes: the same queries within (1 %, 2°) as -1 with both
     # solvers, 10-30 % less matching time (docs/localization_benchmark.md)
     depth_confidence: float = bounded(0.9, Bounds(low=-1, high=1), "--depth-confidence")
+    # Its attention costs 30-60 ms per image pair on two CPU cores, growing with the square
+    # of the keypoints: LighterGlue matches the query's strongest keypoints against the first
+    # retrieved db images only. 512 and 3 on the validation scenes: as many queries within
+    # (1 %, 2°) as all 1,024 keypoints against every image (35 / 34 of 44 against 34 / 34,
+    # OpenCV / pycolmap), no wrong pose accepted, 3x less matching time, and faster per query
+    # than SIFT-NN (docs/localization_benchmark.md, "Learned keypoints").
+    max_query_keypoints: int = bounded(512, COUNT, "--max-query-keypoints")
+    max_db_images: int = bounded(3, COUNT, "--max-db-images")
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+def strongest(query: QueryView, count: int) -> np.ndarray:
+    """Indices of the query's ``count`` highest-scoring keypoints, in their stored order; all
+    of them for a view without detector scores (re-triangulation's image pairs)."""
+    n = len(query.keypoints)
+    if query.scores is None or count >= n:
+        return np.arange(n)
+    return np.sort(np.argsort(-query.scores, kind="stable")[:count])
 
 
 @register("lighterglue")
@@ -81,35 +98,46 @@ class LighterGlueMatcher:
     needs_descriptors = True
     detector = "xfeat"
 
-    def __init__(self, min_confidence: float = 0.1, depth_confidence: float = 0.9):
+    def __init__(self, min_confidence: float = 0.1, depth_confidence: float = 0.9,
+                 max_query_keypoints: int = 512, max_db_images: int = 3):
         from ..learned import lighterglue_model
 
-        self.conf = LighterGlueConfig(min_confidence, depth_confidence)
+        self.conf = LighterGlueConfig(min_confidence, depth_confidence, max_query_keypoints,
+                                      max_db_images)
         self.model = lighterglue_model()  # shared: its settings are set at every call
 
     def describe(self) -> dict:
         return {"name": self.name, **asdict(self.conf)}
 
-    def _pair(self, query: QueryView, db: DatabaseView) -> Matches2D3D:
+    def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
+        """The query encoded once, then matched against each db image (one-to-many LightGlue,
+        the network and weights of the wheel's LighterGlue)."""
         import torch
 
-        if len(query.keypoints) == 0 or len(db.point_index) == 0:
+        from .lightglue_one_to_many import OneToManyLightGlue
+
+        database = [db for db in database[: self.conf.max_db_images] if len(db.point_index)]
+        if len(query.keypoints) == 0 or not database:
             return Matches2D3D.empty()
 
-        def side(keypoints, descriptors, size):
+        def tensors(keypoints, descriptors, size):
             return (torch.from_numpy(np.asarray(keypoints, np.float32))[None],
                     torch.from_numpy(np.asarray(descriptors, np.float32))[None],
                     torch.tensor(size, dtype=torch.float32)[None])
 
-        k0, d0, s0 = side(query.keypoints, query.descriptors, query.image_size)
-        k1, d1, s1 = side(db.keypoints, db.descriptors, db.image_size)
-        self.model.net.conf.depth_confidence = self.conf.depth_confidence
-        out = self.model({"keypoints0": k0, "keypoints1": k1, "descriptors0": d0,
-                          "descriptors1": d1, "image_size0": s0, "image_size1": s1},
-                         min_conf=self.conf.min_confidence)
-        pairs = out["matches"][0].numpy().astype(np.int64)
-        scores = out["scores"][0].numpy().astype(np.float32)
-        return Matches2D3D(pairs[:, 0], db.point_index[pairs[:, 1]], scores)
-
-    def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
-        return match_each(query, database, self._pair)
+        net = self.model.net
+        net.conf.depth_confidence = self.conf.depth_confidence
+        net.conf.filter_threshold = self.conf.min_confidence
+        glue = OneToManyLightGlue(net)
+        keep = strongest(query, self.conf.max_query_keypoints)
+        with torch.inference_mode():
+            encoded = glue.encode_query(*tensors(query.keypoints[keep], query.descriptors[keep],
+                                                 query.image_size))
+            per_image = []
+            for db in database:
+                pair = glue.match(encoded, glue.encode(*tensors(db.keypoints, db.descriptors,
+                                                                db.image_size)))
+                per_image.append(Matches2D3D(keep[pair.query_index.numpy()],
+                                             db.point_index[pair.db_index.numpy()],
+                                             pair.scores.numpy().astype(np.float32)))
+        return merge_matches(per_image)
