@@ -153,3 +153,32 @@ def test_run_labels_name_matcher_and_detector():
         benchmark.main(Path("nowhere"), Path("out"), matcher_names=["sift-nn@xfeat"])
     with pytest.raises(DgclocError, match="--detector must be one of"):
         benchmark.main(Path("nowhere"), Path("out"), matcher_names=["dgcgnn@orb"])
+
+
+def test_lighterglue_settings_script_variants_and_untimed_copies(tmp_path):
+    """pipelines/localization_benchmark/lighterglue_settings.py: every variant is a valid
+    LighterGlue config, and a retime starts from the runs' inputs without their timings."""
+    import importlib.util
+
+    from dgcloc.matchers.xfeat import LighterGlueConfig
+
+    path = Path(__file__).resolve().parents[1] / "pipelines" / "localization_benchmark" \
+        / "lighterglue_settings.py"
+    spec = importlib.util.spec_from_file_location("lighterglue_settings", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    for options in script.VARIANTS.values():
+        LighterGlueConfig(**options)
+    assert set(script.EVALUATION_VARIANTS) <= set(script.VARIANTS)
+    assert "lighterglue+i5" not in script.labels("evaluation")
+    for fold in (0, 1):
+        run = tmp_path / "src" / "runs" / "et" / f"fold{fold}"
+        (run / "model-xfeat").mkdir(parents=True)
+        for name in ("features.h5", "features.time.json", "map-xfeat.h5", "pairs-query.txt",
+                     "matches-sift-nn.h5", "matches-sift-nn.time.json", "poses-sift-nn.txt"):
+            (run / name).write_text(name)
+    script.copy_untimed(tmp_path / "src", tmp_path / "dst", folds=1)
+    copied = tmp_path / "dst" / "runs" / "et"
+    assert [p.name for p in copied.iterdir()] == ["fold0"]
+    assert sorted(p.name for p in (copied / "fold0").iterdir()) == [
+        "features.h5", "map-xfeat.h5", "model-xfeat", "pairs-query.txt"]
