@@ -70,12 +70,12 @@ class LighterGlueConfig:
     # 0.9 on the validation scenes: the same queries within (1 %, 2°) as -1 with both
     # solvers, 10-30 % less matching time (docs/localization_benchmark.md)
     depth_confidence: float = bounded(0.9, Bounds(low=-1, high=1), "--depth-confidence")
-    # Its attention costs 30-60 ms per image pair on two CPU cores, growing with the square
+    # Its attention costs 40-70 ms per image pair on two CPU cores, growing with the square
     # of the keypoints: LighterGlue matches the query's strongest keypoints against the first
     # retrieved db images only. 512 and 3 on the validation scenes: as many queries within
     # (1 %, 2°) as all 1,024 keypoints against every image (35 / 34 of 44 against 34 / 34,
     # OpenCV / pycolmap), no wrong pose accepted, 3x less matching time, and faster per query
-    # than SIFT-NN (docs/localization_benchmark.md, "Learned keypoints").
+    # than SIFT-NN (docs/localization_benchmark.md, "LighterGlue at SIFT-NN's speed").
     max_query_keypoints: int = bounded(512, COUNT, "--max-query-keypoints")
     max_db_images: int = bounded(3, COUNT, "--max-db-images")
 
