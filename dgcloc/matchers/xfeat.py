@@ -101,10 +101,12 @@ class LighterGlueMatcher:
     def __init__(self, min_confidence: float = 0.1, depth_confidence: float = 0.9,
                  max_query_keypoints: int = 512, max_db_images: int = 3):
         from ..learned import lighterglue_model
+        from .lightglue_one_to_many import OneToManyLightGlue
 
         self.conf = LighterGlueConfig(min_confidence, depth_confidence, max_query_keypoints,
                                       max_db_images)
         self.model = lighterglue_model()  # shared: its settings are set at every call
+        self.glue = OneToManyLightGlue(self.model.net)
 
     def describe(self) -> dict:
         return {"name": self.name, **asdict(self.conf)}
@@ -113,8 +115,6 @@ class LighterGlueMatcher:
         """The query encoded once, then matched against each db image (one-to-many LightGlue,
         the network and weights of the wheel's LighterGlue)."""
         import torch
-
-        from .lightglue_one_to_many import OneToManyLightGlue
 
         database = [db for db in database[: self.conf.max_db_images] if len(db.point_index)]
         if len(query.keypoints) == 0 or not database:
@@ -125,10 +125,9 @@ class LighterGlueMatcher:
                     torch.from_numpy(np.asarray(descriptors, np.float32))[None],
                     torch.tensor(size, dtype=torch.float32)[None])
 
-        net = self.model.net
-        net.conf.depth_confidence = self.conf.depth_confidence
-        net.conf.filter_threshold = self.conf.min_confidence
-        glue = OneToManyLightGlue(net)
+        glue = self.glue
+        glue.net.conf.depth_confidence = self.conf.depth_confidence
+        glue.net.conf.filter_threshold = self.conf.min_confidence
         keep = strongest(query, self.conf.max_query_keypoints)
         with torch.inference_mode():
             encoded = glue.encode_query(*tensors(query.keypoints[keep], query.descriptors[keep],

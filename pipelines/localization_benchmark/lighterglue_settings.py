@@ -66,9 +66,7 @@ def copy_untimed(source: Path, target: Path, folds: int) -> None:
 def retime(source: Path, target: Path, split: str, folds: int,
            scene_cache: Path | None) -> Path:
     copy_untimed(source, target, folds)
-    return benchmark.main(shared_folder(), target, split=split, matcher_names=labels(split),
-                          matcher_options=VARIANTS, folds=folds, progress=False,
-                          scene_cache=scene_cache or source / "scenes")
+    return run(split, target, folds, scene_cache or source / "scenes")
 
 
 if __name__ == "__main__":
