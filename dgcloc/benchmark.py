@@ -66,6 +66,8 @@ class BenchmarkScene:
     reference: Literal["sfm", "7scenes"]
     licence: str
     kind: str
+    # one camera for all photos: a fixed lens whose files carry no focal length
+    single_camera: bool = False
 
     def images(self, shared: Path) -> Path:
         root = Path(shared) / self.path
@@ -82,6 +84,15 @@ SCENES: tuple[BenchmarkScene, ...] = (
                    "plush toy on a chair, indoor"),
     BenchmarkScene("copr", "data/train/odm_copr", "validation", "sfm", "CC BY-SA 4.0",
                    "low-altitude aerial, coastal dunes"),
+    # A dense museum capture (CC BY-NC-SA 4.0, evaluation only): square crops of one camera
+    # whose focal tag was removed, so one shared camera (its SOURCE.md).
+    BenchmarkScene("alexander", "data/train/vork_alexander", "validation", "sfm",
+                   "CC BY-NC-SA 4.0 (evaluation only)", "marble head in a gallery, dense",
+                   single_camera=True),
+    # Not trained on by the shipped model (Apache-2.0, so a later model may train on it and
+    # must then drop it from here).
+    BenchmarkScene("viking", "data/train/sfm_viking", "validation", "sfm", "Apache-2.0",
+                   "painted figurine, ring of views, dense"),
     BenchmarkScene("kitchen", "data/train/vggsfm_kitchen", "evaluation", "sfm",
                    "CC BY-NC 4.0 (evaluation only)", "LEGO on a table, indoor 360°"),
     BenchmarkScene("apple", "data/train/vggsfm_apple", "evaluation", "sfm",
@@ -135,7 +146,8 @@ def _reference(scene: BenchmarkScene, shared: Path, out: Path, progress: bool) -
         if not (target / "images.bin").exists():
             triangulate_scene(root.parent, root.name, target, progress=progress)
         return target
-    return reconstruct(scene.images(shared), out / "reference")
+    return reconstruct(scene.images(shared), out / "reference",
+                       single_camera=scene.single_camera)
 
 
 def scene_depth(model_dir: Path) -> float:
@@ -159,7 +171,7 @@ def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
             progress: bool = True) -> PreparedScene | None:
     """Reference model, the queries of ``fold`` and the map model re-triangulated without them
     (cached); None when the fold holds no image."""
-    from .sfm import triangulate
+    from .sfm import reference_database, triangulate
 
     out = Path(out)
     images = scene.images(shared)
@@ -177,11 +189,14 @@ def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
         return None
     db_names = [n for n in names if n not in set(query_names)]
     db_model = out / f"fold{fold}" / "db_model"
-    stamp = fingerprint(reference=scene_map.model_digest(reference), db=db_names)
+    database = reference_database(reference)
+    database = database if database.is_file() else None  # 7Scenes: no reference SfM
+    stamp = fingerprint(reference=scene_map.model_digest(reference), db=db_names,
+                        features="reference database" if database else "own")
     record = out / f"fold{fold}" / "db_model.json"
     if not (record.exists() and json.loads(record.read_text()).get("fingerprint") == stamp):
         triangulate(images, {n: cameras[n] for n in db_names}, {n: poses[n] for n in db_names},
-                    db_model, progress=progress)
+                    db_model, progress=progress, database=database)
         write_text_atomic(record, json.dumps({"fingerprint": stamp, "db_images": db_names}))
     return PreparedScene(scene, fold, images, db_model, {n: cameras[n] for n in query_names},
                          {n: poses[n] for n in query_names}, db_names, scene_depth(db_model))

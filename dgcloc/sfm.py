@@ -62,11 +62,21 @@ def _status(message: str, show: bool):
     return Console().status(message) if show else contextlib.nullcontext()
 
 
-def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: int = 1) -> Path:
-    """Build (or reuse) ``output_dir/model`` from all images in ``image_dir``.
+def reference_database(model_dir: Path) -> Path:
+    """Where :func:`reconstruct` keeps the COLMAP database of ``model_dir`` (features and
+    verified matches of every image), for :func:`triangulate` to reuse."""
+    return Path(model_dir).parent / "database.db"
+
+
+def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: int = 1,
+                single_camera: bool = False) -> Path:
+    """Build (or reuse) ``output_dir/model`` from the images in ``image_dir``, keeping its
+    database beside it (:func:`reference_database`).
 
     One thread by default: COLMAP's multi-threaded stages are not reproducible, and the
-    demo's ground truth should be the same on every run.
+    demo's ground truth should be the same on every run. ``single_camera`` shares one camera
+    between all images, for captures taken with one fixed lens whose files carry no focal
+    length (per-image cameras then let the focal drift around the capture).
     """
     output_dir = Path(output_dir)
     model_dir = output_dir / "model"
@@ -76,9 +86,9 @@ def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: i
     shutil.rmtree(scratch, ignore_errors=True)
     scratch.mkdir(parents=True)
     database = scratch / "database.db"
+    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
     with quiet_colmap():
-        _features_and_matches(database, image_dir, None, pycolmap.CameraMode.PER_IMAGE,
-                              num_threads)
+        _features_and_matches(database, image_dir, None, mode, num_threads)
         options = pycolmap.IncrementalPipelineOptions()
         options.random_seed = seed
         options.num_threads = num_threads
@@ -88,8 +98,36 @@ def reconstruct(image_dir: Path, output_dir: Path, seed: int = 0, num_threads: i
     best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
     model_dir.mkdir(parents=True, exist_ok=True)
     best.write(model_dir)
+    database.replace(reference_database(model_dir))
     shutil.rmtree(scratch, ignore_errors=True)
     return model_dir
+
+
+def _subset_database(source: Path, target: Path, names: Sequence[str]) -> None:
+    """A copy of the COLMAP database ``source`` in which only the images ``names`` keep their
+    matches: every pair that involves another image is deleted, so a held-out image adds no
+    correspondence. A pair's features and matches do not depend on the other images, so this
+    equals extracting and matching ``names`` alone, without redoing either."""
+    shutil.copyfile(source, target)
+    database = pycolmap.Database.open(target)
+    try:
+        images = database.read_all_images()
+        keep = set(names)
+        missing = keep - {image.name for image in images}
+        if missing:
+            raise DgclocError(f"{len(missing)} images are not in the reference database "
+                              f"(e.g. {sorted(missing)[0]!r})", source)
+        dropped = [image.image_id for image in images if image.name not in keep]
+        for dropped_id in dropped:
+            for image in images:
+                if image.image_id == dropped_id:
+                    continue
+                if database.exists_matches(dropped_id, image.image_id):
+                    database.delete_matches(dropped_id, image.image_id)
+                if database.exists_two_view_geometry(dropped_id, image.image_id):
+                    database.delete_two_view_geometry(dropped_id, image.image_id)
+    finally:
+        database.close()
 
 
 def triangulate(
@@ -99,12 +137,15 @@ def triangulate(
     output_dir: Path,
     num_threads: int = 1,
     progress: bool = False,
+    database: Path | None = None,
 ) -> pycolmap.Reconstruction:
     """Triangulate a COLMAP model of the images ``cameras`` names from their known
     ``cam_from_world`` poses, written to ``output_dir`` (cameras/images/points3D.bin).
 
     COLMAP SIFT at full resolution, exhaustive matching, then COLMAP's point triangulator with
-    the poses and intrinsics held fixed (the ground truth stays the ground truth).
+    the poses and intrinsics held fixed (the ground truth stays the ground truth). With
+    ``database`` (a :func:`reconstruct` database holding these images), its features and
+    matches among ``cameras`` are reused instead of computed again.
     """
     names = list(cameras)
     if not names:
@@ -122,23 +163,30 @@ def triangulate(
     database_path = scratch / "database.db"
     size = max(max(c.width, c.height) for c in cameras.values())
     with quiet_colmap():
-        _features_and_matches(database_path, image_dir, names, pycolmap.CameraMode.PER_IMAGE,
-                              num_threads, max_image_size=size, progress=progress)
+        if database is None:
+            _features_and_matches(database_path, image_dir, names,
+                                  pycolmap.CameraMode.PER_IMAGE, num_threads,
+                                  max_image_size=size, progress=progress)
+        else:
+            _subset_database(database, database_path, names)
         reconstruction = pycolmap.Reconstruction()
-        database = pycolmap.Database.open(database_path)
+        db = pycolmap.Database.open(database_path)
         try:
-            for image in database.read_all_images():
+            for image in db.read_all_images():
+                if image.name not in cameras:
+                    continue
                 camera = cameras[image.name].to_pycolmap()
                 camera.camera_id = image.camera_id
-                database.update_camera(camera)
-                reconstruction.add_camera_with_trivial_rig(camera)
+                db.update_camera(camera)
+                if not reconstruction.exists_camera(image.camera_id):
+                    reconstruction.add_camera_with_trivial_rig(camera)
                 reconstruction.add_image_with_trivial_frame(
                     pycolmap.Image(name=image.name, camera_id=image.camera_id,
                                    image_id=image.image_id),
                     poses[image.name].to_pycolmap(),
                 )
         finally:
-            database.close()
+            db.close()
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = num_threads
         output_dir.mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,9 @@ from conftest import shared_path
 from dgcloc import benchmark, scene_map
 from dgcloc.benchmark import QueryRecord, RunRecord, merge_folds, select_scenes, summarize
 from dgcloc.errors import DgclocError
+from dgcloc.geometry import Camera, Rigid3d
 from dgcloc.scene_map import read_model
+from dgcloc.sfm import triangulate
 from dgcloc.verification import VerifyConfig
 
 
@@ -84,6 +86,15 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
     db_model = read_model(prepared.db_model)
     assert not set(prepared.queries) & {im.name for im in db_model.images.values()}
     assert prepared.depth > 0
+    # The fold map reuses the reference's features and db-db matches: the same model as
+    # extracting and matching the db images alone.
+    assert (tmp_path / "scenes" / "et" / "reference" / "database.db").is_file()
+    db_images = list(db_model.images.values())
+    cameras = {im.name: Camera.from_pycolmap(db_model.cameras[im.camera_id]) for im in db_images}
+    poses = {im.name: Rigid3d.from_pycolmap(im.cam_from_world()) for im in db_images}
+    own = triangulate(prepared.images, cameras, poses, tmp_path / "own")
+    assert own.num_points3D() == db_model.num_points3D() > 100
+    assert own.compute_num_observations() == db_model.compute_num_observations()
 
     assert "## Summary, validation scenes (et)" in md.read_text()
     assert (tmp_path / "benchmark.png").stat().st_size > 10_000
