@@ -16,15 +16,18 @@ A pose is accepted only when its support looks like that of a real match set:
   outliers hold many such poses); a real one stands out. ``rival_ratio`` =
   rival_inliers / num_inliers.
 
-The defaults depend on the matcher, because their wrong poses differ: DGC-GNN's come with
-dozens of consistent inliers, SIFT's with a handful. Each was chosen on the localization
-benchmark's validation scenes only, as the loosest rule of a grid that accepted no wrong pose of
-that matcher with either solver (:data:`DEFAULTS`, docs/localization_benchmark.md).
+Every rule stands on a :data:`FLOOR` that all matchers share, set before any tuning, so that
+no matcher accepts a pose of a handful of inliers whose rival is as strong. Above it the
+defaults depend on the matcher, because their wrong poses differ: DGC-GNN's come with dozens of
+consistent inliers, SIFT's with a handful. Each was chosen on the localization benchmark's
+validation scenes only, by leave-one-scene-out, with a margin: the rule must stay clean when
+every threshold moves 20 % toward loose (:data:`DEFAULTS`, docs/localization_benchmark.md). A
+matcher that made no wrong pose there gets the floor.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -48,6 +51,34 @@ class VerifyConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+    def at_least(self, other: VerifyConfig) -> VerifyConfig:
+        """This rule, made at least as strict as ``other`` in every threshold."""
+        return replace(
+            self,
+            min_inliers=max(self.min_inliers, other.min_inliers),
+            min_inlier_ratio=max(self.min_inlier_ratio, other.min_inlier_ratio),
+            min_coverage=max(self.min_coverage, other.min_coverage),
+            min_support_images=max(self.min_support_images, other.min_support_images),
+            max_rival_ratio=min(self.max_rival_ratio, other.max_rival_ratio),
+        )
+
+    def loosened(self, fraction: float) -> VerifyConfig:
+        """Every threshold moved ``fraction`` toward loose: the margin a chosen rule must keep
+        (inlier counts round down, the rival ratio is capped at 1)."""
+        return replace(
+            self,
+            min_inliers=max(1, int(self.min_inliers * (1 - fraction))),
+            min_inlier_ratio=self.min_inlier_ratio * (1 - fraction),
+            min_coverage=self.min_coverage * (1 - fraction),
+            max_rival_ratio=min(1.0, self.max_rival_ratio * (1 + fraction)),
+        )
+
+
+# The floor of every matcher's default, set a priori and not tuned: three minimal samples of
+# inliers (COLMAP registers no image under 30 when mapping) and no rival pose with more than
+# 0.8 of the inliers, which a chance pose among outliers has (docs/localization_benchmark.md).
+FLOOR = VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.8)
 
 
 # Per matcher: the grid rule with the most recall and no wrong pose accepted on the validation
@@ -99,8 +130,8 @@ def _native_detector(matcher: str) -> str:
 
 def default_for(matcher: str, adapted: bool = False, detector: str | None = None) -> VerifyConfig:
     """The verification rule of a matcher on ``detector``'s keypoints (default: its own; the
-    strict class default for a combination not tuned)."""
-    return DEFAULTS.get(rule_family(matcher, adapted, detector), VerifyConfig())
+    strict class default for a combination not tuned), never looser than :data:`FLOOR`."""
+    return DEFAULTS.get(rule_family(matcher, adapted, detector), VerifyConfig()).at_least(FLOOR)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ from dgcloc.geometry import Camera, Rigid3d, rotation_angle_deg
 from dgcloc.pnp import PnPConfig, confs, estimate_pose
 from dgcloc.verification import (
     DEFAULTS,
+    Verification,
     VerifyConfig,
     coverage,
     default_for,
@@ -141,3 +142,34 @@ def test_the_rule_follows_the_keypoints_a_descriptor_free_matcher_ran_on():
     assert default_for("lighterglue+dc95") == default_for("lighterglue")
     assert default_for("dgcgnn@xfeat+adapt5min") == DEFAULTS["dgcgnn+adapt"]
     assert default_for("dgcgnn", detector="disk") == VerifyConfig()  # never tuned
+
+
+def test_the_floor_refuses_a_handful_of_inliers_with_an_equal_rival_for_every_matcher():
+    """The stairs case: 5 inliers of 25 matches, a rival pose of 5 (ratio 1.0). No matcher's
+    default accepts it, on any keypoints, adapted or not; every default stands on the floor."""
+    from dgcloc import matchers
+    from dgcloc.verification import FLOOR
+
+    weak = Verification(num_inliers=5, inlier_ratio=0.2, coverage=0.3, support_images=3,
+                        rival_inliers=5)
+    strong_rival = Verification(num_inliers=40, inlier_ratio=0.5, coverage=0.5,
+                                support_images=5, rival_inliers=38)
+    names = [*matchers.available(), *DEFAULTS, "unknown"]
+    for name in names:
+        for detector in (None, "sift", "xfeat"):
+            for adapted in (False, True):
+                rule = default_for(name, adapted, detector)
+                assert rule == rule.at_least(FLOOR), (name, detector, adapted)
+                assert weak.failures(rule), (name, detector, adapted)
+                assert strong_rival.failures(rule), (name, detector, adapted)
+
+
+def test_rules_combine_and_loosen_threshold_by_threshold():
+    strict = VerifyConfig(min_inliers=40, min_coverage=0.1, max_rival_ratio=0.5)
+    loose = VerifyConfig(min_inliers=12, min_coverage=0.2, max_rival_ratio=0.8)
+    both = strict.at_least(loose)
+    assert (both.min_inliers, both.min_coverage, both.max_rival_ratio) == (40, 0.2, 0.5)
+    looser = strict.loosened(0.2)
+    assert (looser.min_inliers, looser.max_rival_ratio) == (32, 0.6)
+    assert looser.min_coverage == pytest.approx(0.08)
+    assert VerifyConfig(max_rival_ratio=0.9).loosened(0.2).max_rival_ratio == 1.0
