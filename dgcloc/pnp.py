@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from .confidence import pose_confidence
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d
 from .options import (
@@ -136,6 +137,7 @@ class PoseResult:
             "failure": self.failure,
             "cam_from_world": _pose_record(self.cam_from_world),
             "verification": None if self.verification is None else self.verification.to_dict(),
+            "confidence": pose_confidence(self.verification),
             "rejected_cam_from_world": _pose_record(self.rejected_pose),
         }
 
