@@ -56,6 +56,17 @@ def recorded_queries(matches_path: Path) -> dict[str, Camera]:
         raise DgclocError("records no query cameras: give --queries", matches_path) from None
 
 
+def recorded_rule(matches_prov: Provenance, features_prov: Provenance) -> VerifyConfig:
+    """The default verification rule of what a matches file records: its matcher, whether its
+    weights were adapted to the map, and the keypoints of the features it was made from. Stage
+    mode verifies with it whatever matcher the command line names."""
+    matcher = matches_prov.settings.get("matcher", {})
+    if not isinstance(matcher, dict):
+        matcher = {}
+    return default_for(str(matcher.get("name", "")), "adapted_to_map" in matcher,
+                       detector_of(features_prov.settings))
+
+
 def localize_query(
     name: str,
     matches: QueryMatches,
@@ -104,9 +115,7 @@ def localize_all(
     """
     features_prov, smap = load_inputs(feature_path, map_path)
     matches_prov = read_h5_file(matches_path, "match")
-    matcher = matches_prov.settings.get("matcher", {})
-    verify = verify or default_for(matcher.get("name", ""), "adapted_to_map" in matcher,
-                                   detector_of(features_prov.settings))
+    verify = verify or recorded_rule(matches_prov, features_prov)
     require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
     where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
     require_input(matches_prov, matches_path, "map", smap.provenance, where)

@@ -74,9 +74,9 @@ def test_budget_resume_and_loading(maupertuis, tmp_path):
     assert "adapted_to_map" not in matchers.create("dgcgnn").describe()
     from dgcloc.cli.stages import _adapted  # the CLI's choice of verification rule
 
-    assert _adapted(tmp_path / "a.pt", None, None)
-    assert not _adapted(adapt.AdaptConfig().start_weights(), None, None)
-    assert _adapted(None, None, adapt_minutes=2.0)
+    assert _adapted(tmp_path / "a.pt", None)
+    assert not _adapted(adapt.AdaptConfig().start_weights(), None)
+    assert _adapted(None, adapt_minutes=2.0)
 
 
 def replace_steps(steps):

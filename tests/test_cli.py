@@ -105,7 +105,7 @@ def test_match_query_missing_from_features(workdir):
 def test_matcher_options_belong_to_their_matcher(workdir):
     result = dgcloc("match", "--workdir", workdir, "--max-db-images", 5)
     assert_clean_error(result, "--max-db-images is a LighterGlue option", "for sift-nn")
-    result = dgcloc("localize", "--workdir", workdir, "--matcher", "lighterglue",
+    result = dgcloc("match", "--workdir", workdir, "--matcher", "lighterglue",
                     "--max-query-keypoints", 0)
     assert_clean_error(result, "--max-query-keypoints must be an integer ≥ 1")
     result = dgcloc("match", "--workdir", workdir, "--matcher", "lighterglue", "--bf16")
@@ -262,8 +262,14 @@ def test_whole_scene_run_imports_no_torch_and_writes_to_the_default_folder(data_
     out = Path("outputs/7scenes/stairs")
     for name in ("features.h5", "map.h5", "matches-sift-nn.h5", "poses_log.json", "report.json"):
         assert (out / name).is_file(), name
-    assert json.loads((out / "report.json").read_text())["hloc"]["n_queries"] > 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["hloc"]["n_queries"] > 0
     assert f"→ {out / 'poses.txt'}" in proc.stdout
+    # The sample's map holds ~20 points a fold: SIFT's poses have 4-5 inliers and a rival as
+    # strong, every one metres off. The shared verification floor refuses them.
+    for query in report["queries"]:
+        assert not query["localized"] or (query["center_error"] < 0.5
+                                          and query["rotation_deg"] < 10), query
 
 
 def test_entry_point_errors_are_one_line_with_exit_codes():
@@ -278,3 +284,38 @@ def test_entry_point_errors_are_one_line_with_exit_codes():
     proc = subprocess.run([str(script), "localize", "--topk", "abc"], capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+
+
+def test_stage_mode_verifies_with_the_rule_its_matches_file_records(tmp_path):
+    """`localize --workdir W` on DGC-GNN's matches verifies with DGC-GNN's rule, not with the
+    rule of `--matcher`'s default (sift-nn); an option stage mode does not use is refused."""
+    from dataclasses import asdict
+
+    from dgcloc.verification import default_for
+
+    data = shared_path(*MAUPERTUIS)
+    work = tmp_path / "w"
+    for args in (["extract", "--images", data / "images"],
+                 ["map", "--sfm", data / "reconstruction", "--holdout", "01.jpg"],
+                 ["pairs", "--queries", work / "queries.txt"],
+                 ["match", "--matcher", "dgcgnn", "--topk", 2]):
+        result = dgcloc(*args, "--workdir", work)
+        assert result.exit_code == 0, result.output
+    matches = work / "matches-dgcgnn.h5"
+    for unused in (["--topk", 3], ["--route", "depth"], ["--matcher", "sift-nn"],
+                   ["--weights", matches]):
+        assert_clean_error(dgcloc("localize", "--workdir", work, *unused),
+                           f"{unused[0]} is not used in stage mode")
+    assert not list(work.glob("poses-*"))
+    result = dgcloc("localize", "--workdir", work)
+    assert result.exit_code == 0, result.output
+    log = json.loads((work / "poses-dgcgnn_log.json").read_text())
+    assert log["verify"] == asdict(default_for("dgcgnn", detector="sift"))
+    assert log["verify"] != asdict(default_for("sift-nn"))
+    given = dgcloc("localize", "--workdir", work, "--min-inliers", 7, "--output",
+                   tmp_path / "given.txt")
+    assert given.exit_code == 0, given.output
+    log = json.loads((tmp_path / "given_log.json").read_text())
+    assert log["verify"]["min_inliers"] == 7
+    assert log["verify"]["max_rival_ratio"] == default_for("dgcgnn").max_rival_ratio
+    assert "confidence" in log["queries"][0]

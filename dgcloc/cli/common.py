@@ -68,6 +68,16 @@ def matcher_options(matcher: str, weights, merge, match_threshold, bf16,
     return lighterglue
 
 
+def refuse_unused(ctx: typer.Context, used: frozenset[str], mode: str) -> None:
+    """One line naming the first option given on the command line that ``mode`` does not use,
+    instead of ignoring it."""
+    for param in ctx.command.params:
+        source = ctx.get_parameter_source(param.name)
+        if param.name not in used and getattr(source, "name", "") in ("COMMANDLINE",
+                                                                       "ENVIRONMENT"):
+            raise DgclocError(f"{param.opts[0]} is not used in {mode}")
+
+
 def in_workdir(given: Path | None, workdir: Path | None, name: str, option: str) -> Path:
     """``given``, or ``name`` inside ``--workdir``; ``option`` is how to give it directly."""
     if given is not None:

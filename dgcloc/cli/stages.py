@@ -31,6 +31,7 @@ from .common import (
     names,
     newest_in_workdir,
     output,
+    refuse_unused,
 )
 
 
@@ -227,7 +228,15 @@ def _rule_defaults(field: str) -> str:
     return ", ".join(f"{getattr(rule, field):g} for {name}"
                      for name, rule in VERIFY_DEFAULTS.items())
 
+# What stage mode (PnP on a matches file) reads; any other option given is refused.
+STAGE_MODE_OPTIONS = frozenset({
+    "workdir", "queries", "gt", "matches", "features", "map_path", "output_path", "solver",
+    "method", "max_error_px", "iterations", "confidence", "seed", "verify", "min_inliers",
+    "min_coverage", "max_rival_ratio", "units"})
+
+
 def localize(
+    ctx: typer.Context,
     workdir: Annotated[
         Path | None,
         typer.Option(help="Folder for outputs; default place of every file (default with "
@@ -351,20 +360,32 @@ def localize(
     # The PnP options default to None: an option not given keeps the preset's value.
     overrides = {"solver": solver, "method": method, "max_error_px": max_error_px,
                  "iterations": iterations, "confidence": confidence, "seed": seed}
-    options = matcher_options(matcher, weights, merge, match_threshold, bf16,
-                              max_query_keypoints, max_db_images)
 
-    def verify_conf(matches: Path | None = None, keypoints: str | None = None):
-        """The rule for this matcher on these keypoints (default: the run's detector)."""
+    def options():
+        return matcher_options(matcher, weights, merge, match_threshold, bf16,
+                               max_query_keypoints, max_db_images)
+
+    def verify_conf():
+        """The rule for this matcher on the run's keypoints."""
         from .. import matchers
 
-        keypoints = keypoints or detector or matchers.native_detector(matcher)
-        return _verify(matcher, _adapted(weights, matches, adapt_minutes), keypoints, verify,
+        keypoints = detector or matchers.native_detector(matcher)
+        return _verify(matcher, _adapted(weights, adapt_minutes), keypoints, verify,
                        min_inliers, min_coverage, max_rival_ratio)
 
-    verify_conf()  # bad thresholds are refused before any work
     check_count("--topk", topk)
-    if dataset is not None or scene is not None:
+    whole_run = [name for name, value in (("--images", images), ("--sfm", sfm),
+                                          ("--holdout", holdout), ("--pairs", pairs_path),
+                                          ("--detector", detector))
+                 if value]
+    dataset_mode = dataset is not None or scene is not None
+    if not dataset_mode and (matches is not None or not whole_run):
+        refuse_unused(ctx, STAGE_MODE_OPTIONS, "stage mode (PnP on a matches file, which "
+                                               "records its matcher and keypoints)")
+    else:
+        options()  # matcher options that belong to another matcher: refused now
+    verify_conf()  # bad thresholds are refused before any work
+    if dataset_mode:
         given = [name for name, value in (("--images", images), ("--sfm", sfm),
                                           ("--queries", queries), ("--holdout", holdout),
                                           ("--pairs", pairs_path), ("--gt", gt),
@@ -376,62 +397,54 @@ def localize(
         if adapt_minutes is not None:
             raise DgclocError("--adapt-minutes is for a whole run on your own scene (--images "
                               "and --sfm); adapt a benchmark scene's map with `dgcloc adapt`")
-        _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk,
+        _localize_dataset(dataset, scene, root, route, workdir, matcher, options(), topk,
                           overrides, verify_conf(), detector)
         return
     pnp = configure("default", overrides)
     if workdir is None:
         raise DgclocError("give --workdir")
-    whole_run = [name for name, value in (("--images", images), ("--sfm", sfm),
-                                          ("--holdout", holdout), ("--pairs", pairs_path),
-                                          ("--detector", detector))
-                 if value]
     if matches is None and not whole_run:
         matches = layout.newest(workdir, layout.MATCHES_GLOB)
-    if matches is not None and adapt_minutes is not None:
-        raise DgclocError("--adapt-minutes is for the whole run (--images and --sfm), where "
-                          "the weights are adapted before matching")
+    if matches is not None and whole_run:
+        raise DgclocError(f"{whole_run[0]} is for the whole run; with --matches, give "
+                          "--queries, --features, --map (and --gt)")
     if matches is not None:
-        if whole_run:
-            raise DgclocError(f"{whole_run[0]} is for the whole run; with --matches, give "
-                              "--queries, --features, --map (and --gt)")
         from .. import localize as localize_stage
-        from ..features import detector_of
         from ..io.features import features_provenance
+        from ..provenance import read_h5_file
 
         feature_path = in_workdir(features, workdir, layout.FEATURES, "--features")
-        keypoints = detector_of(features_provenance(feature_path).settings)
+        rule = localize_stage.recorded_rule(read_h5_file(matches, "match"),
+                                            features_provenance(feature_path))
         localize_stage.main(
             feature_path, in_workdir(map_path, workdir, layout.MAP, "--map"), matches,
             output_path or layout.poses_for_matches(matches, workdir), queries, pnp,
-            verify_conf(matches, keypoints), gt, units, console=console)
+            _with_thresholds(rule, verify, min_inliers, min_coverage, max_rival_ratio), gt,
+            units, console=console)
         return
     if output_path is not None:
         raise DgclocError("--output is for stage mode (--matches); a whole run writes into "
                           "--workdir")
     if images is None or sfm is None:
         raise DgclocError("a whole run needs --images and --sfm (or give --matches)")
+    run_options = options()
     from ..pipeline import RunConfig, run
     from ..report import localized
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
               RunConfig(matcher=matcher, topk=topk or 10, pnp=pnp, units=units,
-                        matcher_options=options, verify=verify_conf(),
+                        matcher_options=run_options, verify=verify_conf(),
                         adapt_minutes=adapt_minutes, detector=detector),
               console=console)
     console.print(f"{localized(out.results)} → {out.poses}")
     console.print(f"report: {out.report}")
 
 
-def _adapted(weights: Path | None, matches: Path | None, adapt_minutes: float | None) -> bool:
+def _adapted(weights: Path | None, adapt_minutes: float | None) -> bool:
     """Whether the poses come from scene-adapted weights (they verify with their own rule):
-    adapted in this run, given as --weights, or named by the matches file's provenance."""
+    adapted in this run, or given as --weights."""
     if adapt_minutes is not None:
         return True
-    if matches is not None and matches.is_file():
-        from ..provenance import read_h5_file
-
-        return "adapted_to_map" in read_h5_file(matches, "match").settings.get("matcher", {})
     if weights is not None and weights.is_file():
         from ..model import read_adaptation
 
@@ -442,16 +455,23 @@ def _adapted(weights: Path | None, matches: Path | None, adapt_minutes: float | 
 def _verify(matcher: str, adapted: bool, detector: str, enabled: bool, min_inliers: int | None,
             min_coverage: float | None, max_rival_ratio: float | None):
     """The matcher's verification rule on these keypoints, with the thresholds the user gave."""
-    from dataclasses import replace
-
     from ..verification import default_for
+
+    return _with_thresholds(default_for(matcher, adapted, detector), enabled, min_inliers,
+                            min_coverage, max_rival_ratio)
+
+
+def _with_thresholds(rule, enabled: bool, min_inliers: int | None, min_coverage: float | None,
+                     max_rival_ratio: float | None):
+    """``rule`` with the thresholds the user gave (and ``--no-verify``)."""
+    from dataclasses import replace
 
     given = {k: v for k, v in (("min_inliers", min_inliers), ("min_coverage", min_coverage),
                                ("max_rival_ratio", max_rival_ratio)) if v is not None}
     if given and not enabled:
         raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio are "
                           "verification thresholds; they cannot be given with --no-verify")
-    return replace(default_for(matcher, adapted, detector), enabled=enabled, **given)
+    return replace(rule, enabled=enabled, **given)
 
 
 def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, topk, overrides,
