@@ -11,6 +11,7 @@ cameras would give confident poses from mismatched data.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -23,6 +24,7 @@ from .errors import DgclocError
 from .evaluation import check_gt_coverage, evaluate_poses
 from .features import detector_of
 from .geometry import Camera
+from .guided import GuidedConfig, guided_pass
 from .io.atomic import write_text_atomic
 from .io.features import Features, check_image_size, read_features
 from .io.matches import QueryMatches, read_all_matches
@@ -75,11 +77,15 @@ def localize_query(
     scene_map: SceneMap,
     conf: PnPConfig,
     verify: VerifyConfig,
+    guided: GuidedConfig | None = None,
 ) -> PoseResult:
     """PnP on one query's matches against ``scene_map``, then verification: the unit every
     run repeats, and the demo's leave-one-out loop (each query against a map without it).
 
-    The verification is always recorded; the pose is refused only when ``verify.enabled``.
+    With ``guided``, the first pose is re-estimated from pairs found near its projections
+    (:mod:`dgcloc.guided`), and verified on those; a pose the pass cannot confirm is a
+    failure. The verification is always recorded; the pose is refused only when
+    ``verify.enabled``.
     """
     points = point_index_by_id(scene_map, matches.point3D_id)
     keypoints = features.keypoints[matches.keypoint_index]
@@ -87,6 +93,16 @@ def localize_query(
     if not result.success:
         return result
     db = scene_map.image_indices(matches.db_images)
+    if guided is not None:
+        start = time.perf_counter()
+        second = guided_pass(name, features.keypoints, features.colors, camera, scene_map, db,
+                             result.cam_from_world, conf, guided)
+        # the time of both passes, as a user waits for them
+        spent = replace(second.pose, time_s=result.time_s + time.perf_counter() - start)
+        if not spent.success:
+            return spent
+        result, points = spent, second.matches.point_index
+        keypoints = features.keypoints[second.matches.keypoint_index]
     inlier_points = np.unique(points[result.inlier_mask])
     support = support_images(inlier_points, scene_map.track_offsets, scene_map.track_image, db)
     rest = ~result.inlier_mask
