@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 
 from dgcloc import matchers
@@ -78,6 +80,30 @@ def test_dgcgnn_matcher_batched_equals_per_image(tmp_path, rng):
     pooled = before.match(q, dbs)
     all_points = set(np.concatenate([d.point_index for d in dbs]).tolist())
     assert len(pooled) > 0 and set(pooled.point_index.tolist()) <= all_points
+
+
+def test_dgcgnn_matches_only_the_strongest_query_keypoints(tmp_path, rng):
+    """With max_query_keypoints, only the query's strongest keypoints go in, and the matches
+    index the query's full keypoint list."""
+    import torch
+
+    from dgcloc.model import DGCGNN, save_matcher
+
+    torch.manual_seed(0)
+    save_matcher(DGCGNN(), tmp_path / "w.pt")
+    q, dbs = _views(rng)
+    q.scores = rng.uniform(0, 1, len(q.keypoints)).astype(np.float32)
+    strong = np.sort(np.argsort(-q.scores)[:40])
+    few = matchers.create("dgcgnn", weights=tmp_path / "w.pt", threshold=0.0,
+                          max_query_keypoints=40)
+    out = few.match(q, dbs)
+    assert len(out) > 0 and np.isin(out.keypoint_index, strong).all()
+    assert few.describe()["max_query_keypoints"] == 40
+    subset = replace(q, keypoints=q.keypoints[strong], bearings=q.bearings[strong],
+                     colors=q.colors[strong], scores=q.scores[strong])
+    alone = matchers.create("dgcgnn", weights=tmp_path / "w.pt", threshold=0.0).match(subset, dbs)
+    np.testing.assert_array_equal(out.keypoint_index, strong[alone.keypoint_index])
+    np.testing.assert_allclose(out.scores, alone.scores, atol=1e-5)
 
 
 def test_dgcgnn_matcher_needs_weights(tmp_path, monkeypatch):

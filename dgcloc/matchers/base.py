@@ -60,6 +60,15 @@ class Matcher(Protocol):
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D: ...
 
 
+def strongest(query: QueryView, count: int) -> np.ndarray:
+    """Indices of the query's ``count`` highest-scoring keypoints, in their stored order; all
+    of them for a view without detector scores (re-triangulation's image pairs)."""
+    n = len(query.keypoints)
+    if query.scores is None or count >= n:
+        return np.arange(n)
+    return np.sort(np.argsort(-query.scores, kind="stable")[:count])
+
+
 def describe_matcher(matcher: Matcher) -> dict:
     """Name and settings (``describe()`` where the matcher has one), for provenance records."""
     describe = getattr(matcher, "describe", None)

@@ -28,7 +28,7 @@ from ..model.config import MATCH_THRESHOLD
 from ..options import COUNT, NON_NEGATIVE_INT, UNIT_INTERVAL, bounded, check_fields
 from ..provenance import file_digest
 from . import register
-from .base import DatabaseView, Matches2D3D, QueryView, merge_matches
+from .base import DatabaseView, Matches2D3D, QueryView, merge_matches, strongest
 
 MERGE_MODES = ("after", "before")
 
@@ -40,6 +40,8 @@ class DGCGNNMatcherConfig:
     threshold: float = bounded(MATCH_THRESHOLD, UNIT_INTERVAL, "--match-threshold")
     min_points: int = bounded(10, COUNT)
     max_points: int = bounded(1024, COUNT)
+    # the query's strongest N keypoints go in (all of them by default, as in training)
+    max_query_keypoints: int = bounded(1024, COUNT, "--max-query-keypoints")
     seed: int = bounded(933, NON_NEGATIVE_INT)  # the reference's evaluation seed
     bf16: bool = False
 
@@ -118,8 +120,9 @@ class DGCGNNMatcher:
         if len(query.keypoints) == 0:
             return Matches2D3D.empty()
         device = next(self.model.parameters()).device
-        pts2d = torch.as_tensor(query.bearings, dtype=torch.float32, device=device)
-        col2d = torch.as_tensor(colors_to_unit(query.colors), device=device)
+        keep2d = strongest(query, self.conf.max_query_keypoints)
+        pts2d = torch.as_tensor(query.bearings[keep2d], dtype=torch.float32, device=device)
+        col2d = torch.as_tensor(colors_to_unit(query.colors[keep2d]), device=device)
         kept = [(db, self._subsample(len(db.point_index), rng)) for db in sets
                  if len(db.point_index) >= self.conf.min_points]
         if not kept:
@@ -134,7 +137,7 @@ class DGCGNNMatcher:
         per_image = []
         for (db, keep), out in zip(kept, outputs, strict=True):
             i3d, i2d = out["matches"].cpu().numpy().T
-            per_image.append(Matches2D3D(i2d.astype(np.int64), db.point_index[keep][i3d],
+            per_image.append(Matches2D3D(keep2d[i2d].astype(np.int64), db.point_index[keep][i3d],
                                          out["match_scores"].float().cpu().numpy()))
         return merge_matches(per_image)
 

@@ -16,7 +16,7 @@ import numpy as np
 from ..learned import require_xfeat
 from ..options import COUNT, UNIT_INTERVAL, Bounds, bounded, check_fields
 from . import register
-from .base import DatabaseView, Matches2D3D, QueryView, match_each, merge_matches
+from .base import DatabaseView, Matches2D3D, QueryView, match_each, merge_matches, strongest
 
 
 @dataclass(frozen=True)
@@ -81,15 +81,6 @@ class LighterGlueConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
-
-
-def strongest(query: QueryView, count: int) -> np.ndarray:
-    """Indices of the query's ``count`` highest-scoring keypoints, in their stored order; all
-    of them for a view without detector scores (re-triangulation's image pairs)."""
-    n = len(query.keypoints)
-    if query.scores is None or count >= n:
-        return np.arange(n)
-    return np.sort(np.argsort(-query.scores, kind="stable")[:count])
 
 
 @register("lighterglue")
