@@ -80,6 +80,9 @@ def test_dgcgnn_matcher_batched_equals_per_image(tmp_path, rng):
     pooled = before.match(q, dbs)
     all_points = set(np.concatenate([d.point_index for d in dbs]).tolist())
     assert len(pooled) > 0 and set(pooled.point_index.tolist()) <= all_points
+    first = matchers.create("dgcgnn", weights=tmp_path / "w.pt", threshold=0.0, max_db_images=1)
+    only = first.match(q, dbs)
+    np.testing.assert_array_equal(only.point_index, matcher.match(q, dbs[:1]).point_index)
 
 
 def test_dgcgnn_matches_only_the_strongest_query_keypoints(tmp_path, rng):
@@ -139,3 +142,40 @@ def test_sift_run_imports_no_torch(tmp_path):
         capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert (tmp_path / "poses.txt").exists()
+
+
+def test_merge_before_match_hand_case():
+    """Union of the retrieved images' points: sorted by id, each bearing and colour from the
+    highest-ranked image that sees it; above the model's 1024 points, a seeded subset."""
+    from dgcloc.matchers.dgcgnn import pool_points
+
+    first = DatabaseView("a", np.array([7, 3, 5]), np.array([[0.7, 0], [0.3, 0], [0.5, 0]]),
+                         np.array([[7] * 3, [3] * 3, [5] * 3], np.uint8), None)
+    second = DatabaseView("b", np.array([5, 9, 3]), np.array([[-5.0, 0], [-9, 0], [-3, 0]]),
+                          np.array([[50] * 3, [90] * 3, [30] * 3], np.uint8), None)
+    pooled = pool_points([first, second])
+    assert pooled.name == "a+b"
+    np.testing.assert_array_equal(pooled.point_index, [3, 5, 7, 9])
+    np.testing.assert_array_equal(pooled.bearings[:, 0], [0.3, 0.5, 0.7, -9.0])
+    np.testing.assert_array_equal(pooled.colors[:, 0], [3, 5, 7, 90])
+    swapped = pool_points([second, first])  # rank decides whose bearing a shared point keeps
+    np.testing.assert_array_equal(swapped.bearings[:, 0], [-3.0, -5.0, 0.7, -9.0])
+
+
+def test_merge_before_match_caps_the_union(tmp_path):
+    import torch
+
+    from dgcloc.model import DGCGNN, save_matcher
+
+    torch.manual_seed(0)
+    save_matcher(DGCGNN(), tmp_path / "w.pt")
+    matcher = matchers.create("dgcgnn", weights=tmp_path / "w.pt", merge="before",
+                              threshold=0.0, max_points=50)
+    rng = np.random.default_rng(0)
+    q, _ = _views(rng)
+    dbs = [DatabaseView(f"d{i}", np.arange(40 * i, 40 * i + 60), rng.uniform(-0.5, 0.5, (60, 2)),
+                        rng.integers(0, 256, (60, 3)).astype(np.uint8), None) for i in range(2)]
+    out = matcher.match(q, dbs)  # 100 unique points, capped at 50
+    assert len(np.unique(out.point_index)) <= 50 and len(out) > 0
+    again = matcher.match(q, dbs)
+    np.testing.assert_array_equal(out.point_index, again.point_index)  # seeded

@@ -42,6 +42,8 @@ class DGCGNNMatcherConfig:
     max_points: int = bounded(1024, COUNT)
     # the query's strongest N keypoints go in (all of them by default, as in training)
     max_query_keypoints: int = bounded(1024, COUNT, "--max-query-keypoints")
+    # the first N retrieved images are matched (all of the top-k by default)
+    max_db_images: int = bounded(10, COUNT, "--max-db-images")
     seed: int = bounded(933, NON_NEGATIVE_INT)  # the reference's evaluation seed
     bf16: bool = False
 
@@ -61,6 +63,17 @@ class DGCGNNMatcherConfig:
 def colors_to_unit(rgb: np.ndarray) -> np.ndarray:
     """uint8 RGB → [-1, 1], as the reference's data loader (c / 255 * 2 - 1)."""
     return (np.asarray(rgb, np.float64) / 255.0 * 2.0 - 1.0).astype(np.float32)
+
+
+def pool_points(database: Sequence[DatabaseView]) -> DatabaseView:
+    """Merge-before-match (spec §1.4): the retrieved images' points as one set, each point's
+    bearing from the highest-ranked image that sees it (first occurrence), sorted by point."""
+    points = np.concatenate([d.point_index for d in database])
+    _, first = np.unique(points, return_index=True)  # sorted by point, first occurrence
+    stack = {k: np.concatenate([getattr(d, k) for d in database])
+             for k in ("bearings", "colors")}
+    return DatabaseView("+".join(d.name for d in database), points[first],
+                        stack["bearings"][first], stack["colors"][first], None)
 
 
 class DGCGNNMatcher:
@@ -95,17 +108,6 @@ class DGCGNNMatcher:
             return np.arange(n)
         return np.sort(rng.choice(n, self.conf.max_points, replace=False))
 
-    def _pool(self, database: Sequence[DatabaseView]) -> list[DatabaseView]:
-        """Merge-before-match: one point set, first occurrence in rank order, sorted by id."""
-        if not database:
-            return []
-        points = np.concatenate([d.point_index for d in database])
-        _, first = np.unique(points, return_index=True)  # sorted by point, first occurrence
-        stack = {k: np.concatenate([getattr(d, k) for d in database])
-                 for k in ("bearings", "colors")}
-        return [DatabaseView("+".join(d.name for d in database), points[first],
-                             stack["bearings"][first], stack["colors"][first], None)]
-
     def match(self, query: QueryView, database: Sequence[DatabaseView]) -> Matches2D3D:
         import torch  # here, so that importing the matcher's config needs no torch
 
@@ -116,7 +118,8 @@ class DGCGNNMatcher:
         import torch
 
         rng = np.random.default_rng(self.conf.seed)
-        sets = self._pool(database) if self.conf.merge == "before" else list(database)
+        database = list(database)[: self.conf.max_db_images]
+        sets = [pool_points(database)] if self.conf.merge == "before" and database else database
         if len(query.keypoints) == 0:
             return Matches2D3D.empty()
         device = next(self.model.parameters()).device
