@@ -17,7 +17,9 @@ rules of their own), except that scene-adapted weights (``dgcgnn+adapt5min``, �
   strictest (more inliers, then more coverage, then a smaller rival ratio);
 * **leave-one-scene-out**: the same choice on all validation scenes but one, scored on the one
   left out; the wrong poses it accepts there, summed over the scenes and solvers, are the
-  cross-validated false accepts reported beside the rule.
+  cross-validated false accepts reported beside the rule. Where the 20 % margin leaves any, the
+  margin grows (35 %, then 50 %) until none is left, and the rule is chosen with that margin
+  (a false accept that remains at 50 % is reported, not hidden).
 
 The confidence (``dgcloc/confidence.py``) is a logistic model fitted on every estimated pose of
 every group and solver of the validation scenes. With ``--evaluation``, the chosen rules and
@@ -44,7 +46,9 @@ from dgcloc.verification import ADAPTED, FLOOR, Verification, VerifyConfig, rule
 MIN_INLIERS = (12, 16, 20, 25, 30, 40, 50, 60, 80, 100)
 MIN_COVERAGE = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3)
 MAX_RIVAL_RATIO = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3)
-MARGIN = 0.2  # a chosen rule stays clean with every threshold this much looser
+# A chosen rule stays clean with every threshold this much looser: 20 % first, more where
+# leave-one-scene-out still finds a false accept with it.
+MARGINS = (0.2, 0.35, 0.5)
 RECALL = (0.01, 2.0)
 
 
@@ -131,15 +135,16 @@ def strictness(rule: VerifyConfig) -> tuple:
     return rule.min_inliers, rule.min_coverage, -rule.max_rival_ratio
 
 
-def choose(poses: Poses, scenes: Sequence[str]) -> VerifyConfig:
+def choose(poses: Poses, scenes: Sequence[str], margin: float = MARGINS[0]) -> VerifyConfig:
     """The rule for ``scenes``: the floor when they hold no wrong estimate; else the grid rule
-    with the most recall among those clean with a margin (the strictest corner when none is)."""
+    with the most recall among those clean with ``margin`` (the strictest corner when none
+    is)."""
     where = np.isin(poses.scene, list(scenes))
     if poses.wrong(VerifyConfig(enabled=False), where) == 0:
         return FLOOR
     rules = grid()
     clean = [r for r in rules
-             if poses.wrong(r, where) == 0 and poses.wrong(r.loosened(MARGIN), where) == 0]
+             if poses.wrong(r, where) == 0 and poses.wrong(r.loosened(margin), where) == 0]
     if not clean:
         return max(rules, key=strictness)
     return max(clean, key=lambda r: (round(poses.recall(r, where), 9), strictness(r)))
@@ -151,6 +156,7 @@ class Choice:
 
     group: str
     rule: VerifyConfig
+    margin: float
     cv_false_accepts: int
     cv_by_scene: dict[str, int]
     wrong_every_pose: int
@@ -160,13 +166,13 @@ class Choice:
     seconds_per_query: float
 
 
-def leave_one_scene_out(poses: Poses) -> tuple[dict[str, int], float]:
+def leave_one_scene_out(poses: Poses, margin: float = MARGINS[0]) -> tuple[dict[str, int], float]:
     """Per validation scene, the wrong poses accepted there by the rule chosen without it;
     and the recall those held-out rules give, pooled over the scenes."""
     scenes = sorted(set(poses.scene))
     by_scene, hits = {}, np.zeros(len(poses.scene), bool)
     for held in scenes:
-        rule = choose(poses, [s for s in scenes if s != held])
+        rule = choose(poses, [s for s in scenes if s != held], margin)
         here = poses.scene == held
         by_scene[held] = poses.wrong(rule, here)
         hits |= here & poses.accepted(rule) & poses.recalled
@@ -175,14 +181,19 @@ def leave_one_scene_out(poses: Poses) -> tuple[dict[str, int], float]:
 
 
 def tune(runs: Sequence[RunRecord]) -> list[Choice]:
-    """A :class:`Choice` per group of the validation runs ``runs``."""
+    """A :class:`Choice` per group of the validation runs ``runs``: the smallest of
+    :data:`MARGINS` whose leave-one-scene-out check accepts no wrong pose (else the largest),
+    and the rule that margin gives on every validation scene."""
     choices = []
     for group in sorted({group_of(r.matcher) for r in runs}):
         poses = Poses.of([r for r in runs if group_of(r.matcher) == group])
-        rule = choose(poses, sorted(set(poses.scene)))
-        by_scene, cv_recall = leave_one_scene_out(poses)
+        for margin in MARGINS:
+            by_scene, cv_recall = leave_one_scene_out(poses, margin)
+            if sum(by_scene.values()) == 0:
+                break
+        rule = choose(poses, sorted(set(poses.scene)), margin)
         every = VerifyConfig(enabled=False)
-        choices.append(Choice(group, rule, sum(by_scene.values()), by_scene,
+        choices.append(Choice(group, rule, margin, sum(by_scene.values()), by_scene,
                               poses.wrong(every), poses.recall(every), poses.recall(rule),
                               cv_recall, float(poses.seconds.mean())))
     return choices
@@ -268,7 +279,8 @@ def main(records: Sequence[Path], evaluation: Sequence[Path] = (),
     choices = tune(runs)
     for c in choices:
         print(f"{c.group:22s} {c.rule.min_inliers:3d} inliers, coverage {c.rule.min_coverage:.2f},"
-              f" rival ≤ {c.rule.max_rival_ratio:.1f} | wrong (every pose) {c.wrong_every_pose:3d}"
+              f" rival ≤ {c.rule.max_rival_ratio:.1f} (margin {c.margin:.0%})"
+              f" | wrong (every pose) {c.wrong_every_pose:3d}"
               f" | cv false accepts {c.cv_false_accepts} | recall@1%,2° every "
               f"{c.recall_every_pose:.3f} → verified {c.recall_verified:.3f} (cv "
               f"{c.cv_recall:.3f}) | {c.seconds_per_query:.2f} s")
@@ -276,7 +288,7 @@ def main(records: Sequence[Path], evaluation: Sequence[Path] = (),
     print(f"confidence: bias {model.bias:.4f}, weights "
           + ", ".join(f"{n} {w:.4f}" for n, w in zip(confidence.FEATURES, model.weights,
                                                     strict=True)))
-    result = {"floor": asdict(FLOOR), "margin": MARGIN,
+    result = {"floor": asdict(FLOOR), "margins": MARGINS,
               "choices": [{**asdict(c), "rule": asdict(c.rule)} for c in choices],
               "confidence": asdict(model)}
     if evaluation:
