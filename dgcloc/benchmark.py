@@ -23,10 +23,10 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from rich.console import Console
@@ -35,10 +35,19 @@ from . import features as extract_stage
 from . import match as match_stage
 from . import matchers, scene_map
 from .adapt import AdaptConfig
+from .benchmark_records import (
+    QueryRecord,
+    RunRecord,
+    merge_folds,
+    save_records,
+)
+from .benchmark_report import write_report
+from .benchmark_scenes import BenchmarkScene, select_scenes
 from .errors import DgclocError
 from .evaluation import pose_error
 from .geometry import Camera, Rigid3d, camera_center
 from .io.atomic import write_text_atomic
+from .io.colmap import read_model
 from .io.features import features_provenance
 from .io.text import read_pairs, write_pairs, write_poses
 from .localize import localize_all
@@ -47,78 +56,10 @@ from .options import POSITIVE, Bounds, check_number
 from .pairs import retrieval_pairs
 from .pnp import PnPConfig, confs
 from .provenance import existing_fingerprint, fingerprint
-from .verification import Verification, VerifyConfig
+from .verification import VerifyConfig
 
-Split = Literal["validation", "evaluation"]
-THRESHOLDS = ((0.01, 2.0), (0.05, 10.0))  # (fraction of the scene depth, degrees)
-PRECISION_THRESHOLD = THRESHOLDS[1]
 QUERY_EVERY = 5  # every 5th registered image is a query; also the number of folds
 TOPK = 10
-
-
-@dataclass(frozen=True)
-class BenchmarkScene:
-    """One real capture of the benchmark; ``path`` is relative to the shared folder."""
-
-    name: str
-    path: str
-    split: Split
-    reference: Literal["sfm", "7scenes"]
-    licence: str
-    kind: str
-    # one camera for all photos: a fixed lens whose files carry no focal length
-    single_camera: bool = False
-
-    def images(self, shared: Path) -> Path:
-        root = Path(shared) / self.path
-        return root / "images" if (root / "images").is_dir() else root
-
-
-SCENES: tuple[BenchmarkScene, ...] = (
-    BenchmarkScene("british_museum", "data/train/vggsfm_british_museum", "validation", "sfm",
-                   "CC BY-NC 4.0 (evaluation only)", "Internet photos, landmark facade"),
-    # Not trained on by the shipped model; a model trained on them must drop them from here.
-    BenchmarkScene("et", "data/train/bundler_et", "validation", "sfm", "GPL",
-                   "plush toy on books, indoor"),
-    BenchmarkScene("kermit", "data/train/bundler_kermit", "validation", "sfm", "GPL",
-                   "plush toy on a chair, indoor"),
-    BenchmarkScene("copr", "data/train/odm_copr", "validation", "sfm", "CC BY-SA 4.0",
-                   "low-altitude aerial, coastal dunes"),
-    # A dense museum capture (CC BY-NC-SA 4.0, evaluation only): square crops of one camera
-    # whose focal tag was removed, so one shared camera (its SOURCE.md).
-    BenchmarkScene("alexander", "data/train/vork_alexander", "validation", "sfm",
-                   "CC BY-NC-SA 4.0 (evaluation only)", "marble head in a gallery, dense",
-                   single_camera=True),
-    # Not trained on by the shipped model (Apache-2.0, so a later model may train on it and
-    # must then drop it from here).
-    BenchmarkScene("viking", "data/train/sfm_viking", "validation", "sfm", "Apache-2.0",
-                   "painted figurine, ring of views, dense"),
-    BenchmarkScene("kitchen", "data/train/vggsfm_kitchen", "evaluation", "sfm",
-                   "CC BY-NC 4.0 (evaluation only)", "LEGO on a table, indoor 360°"),
-    BenchmarkScene("apple", "data/train/vggsfm_apple", "evaluation", "sfm",
-                   "CC BY-NC 4.0 (evaluation only)", "object on a table, indoor"),
-    BenchmarkScene("s06", "data/train/vggsfm_s06", "evaluation", "sfm",
-                   "CC BY-NC 4.0 (evaluation only)", "building entrance, outdoor"),
-    BenchmarkScene("statue", "data/train/vggsfm_statue", "evaluation", "sfm",
-                   "CC BY-NC 4.0 (evaluation only)", "statue in a station hall"),
-    BenchmarkScene("stairs", "data/real/7scenes_stairs_kapture", "evaluation", "7scenes",
-                   "MSR-LA (7-Scenes)", "7Scenes RGB-D frames, indoor"),
-    BenchmarkScene("sacre_coeur", "data/real/hloc_sacre_coeur/mapping", "evaluation", "sfm",
-                   "Flickr CC (hloc demo)", "tourist photos, wide baseline"),
-)
-
-
-def select_scenes(names: Sequence[str] = (), split: str = "all") -> list[BenchmarkScene]:
-    """The scenes named, or those of ``split`` (validation | evaluation | all)."""
-    if split not in ("validation", "evaluation", "all"):
-        raise DgclocError(f"--split must be validation, evaluation or all, got {split!r}")
-    by_name = {s.name: s for s in SCENES}
-    unknown = [n for n in names if n not in by_name]
-    if unknown:
-        raise DgclocError(f"unknown benchmark scene {unknown[0]!r}; scenes: "
-                          f"{', '.join(by_name)}")
-    chosen = [by_name[n] for n in names] if names else list(SCENES)
-    return [s for s in chosen if split == "all" or s.split == split]
 
 
 @dataclass
@@ -152,7 +93,7 @@ def _reference(scene: BenchmarkScene, shared: Path, out: Path, progress: bool) -
 
 def scene_depth(model_dir: Path) -> float:
     """Median distance between each observing camera and its 3D point."""
-    rec = scene_map.read_model(model_dir)
+    rec = read_model(model_dir)
     distances = []
     for image in rec.images.values():
         if not image.has_pose:
@@ -179,7 +120,7 @@ def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
         raise DgclocError(f"benchmark scene {scene.name!r} not found (is --shared right?)",
                           images)
     reference = _reference(scene, shared, out, progress)
-    rec = scene_map.read_model(reference)
+    rec = read_model(reference)
     registered = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     cameras = {im.name: Camera.from_pycolmap(rec.cameras[im.camera_id]) for im in registered}
     poses = {im.name: Rigid3d.from_pycolmap(im.cam_from_world()) for im in registered}
@@ -202,25 +143,6 @@ def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
                          {n: poses[n] for n in query_names}, db_names, scene_depth(db_model))
 
 
-@dataclass
-class QueryRecord:
-    """One query of one run: errors relative to the scene depth, verification, time."""
-
-    name: str
-    estimated: bool
-    translation_rel: float  # camera-centre error / scene depth (inf when no estimate)
-    rotation_deg: float
-    verification: dict | None
-    num_matches: int
-    time_s: float  # matching and PnP of this query
-    # the query's own feature extraction (its run's mean; None in records from before it was
-    # measured); map building is offline and not counted
-    extract_s: float | None = None
-    # the map this query was localized against, as its matcher needs it: dgcloc's map file,
-    # plus one descriptor per observation for the descriptor matchers (None in older records)
-    map_mb: float | None = None
-
-
 class DetectorInputs(NamedTuple):
     """What one detector's runs on a prepared scene share."""
 
@@ -230,18 +152,6 @@ class DetectorInputs(NamedTuple):
     extract_s: float  # per query
     map_mb: float  # the descriptor-free map file
     descriptor_mb: float  # what one descriptor per observation would add
-
-
-@dataclass
-class RunRecord:
-    """One matcher × solver on one scene (the queries of all its folds)."""
-
-    scene: str
-    split: str
-    matcher: str
-    solver: str
-    depth: float
-    queries: list[QueryRecord] = field(default_factory=list)
 
 
 def label_parts(label: str) -> tuple[str, str]:
@@ -395,74 +305,6 @@ def adapted_matchers(prepared: PreparedScene, out: Path, budgets: Sequence[dict]
     return options
 
 
-def merge_folds(records: Iterable[RunRecord]) -> list[RunRecord]:
-    """One record per scene × matcher × solver, with the queries of every fold."""
-    merged: dict[tuple, RunRecord] = {}
-    splits = {s.name: s.split for s in SCENES}  # the registry is the one source of the split
-    for r in records:
-        key = (r.scene, r.matcher, r.solver)
-        if key not in merged:
-            merged[key] = RunRecord(r.scene, splits.get(r.scene, r.split), r.matcher, r.solver,
-                                    r.depth, [])
-        merged[key].queries += r.queries
-    return list(merged.values())
-
-
-def accepted(query: QueryRecord, verify: VerifyConfig) -> bool:
-    """Whether ``verify`` accepts the query's estimate."""
-    if not query.estimated or query.verification is None:
-        return False
-    if not verify.enabled:
-        return True
-    return not Verification(**query.verification).failures(verify)
-
-
-def within(query: QueryRecord, threshold: tuple[float, float]) -> bool:
-    return query.translation_rel < threshold[0] and query.rotation_deg < threshold[1]
-
-
-def summarize(run: RunRecord, verify: VerifyConfig) -> dict:
-    """Recall, median errors, accepted-pose precision and time of one run under ``verify``."""
-    n = len(run.queries)
-    pairs = [(q, accepted(q, verify)) for q in run.queries]
-    ok = [q for q, keep in pairs if keep]
-    rel = [q.translation_rel if keep else np.inf for q, keep in pairs]
-    rot = [q.rotation_deg if keep else 180.0 for q, keep in pairs]
-    good = [q for q in ok if within(q, PRECISION_THRESHOLD)]
-    return {
-        "scene": run.scene, "split": run.split, "matcher": run.matcher, "solver": run.solver,
-        "queries": n, "accepted": len(ok),
-        **{f"recall@{t:g},{r:g}": sum(within(q, (t, r)) for q in ok) / n for t, r in THRESHOLDS},
-        "median_translation_rel": float(np.median(rel)) if n else float("nan"),
-        "median_rotation_deg": float(np.median(rot)) if n else float("nan"),
-        "precision": len(good) / len(ok) if ok else float("nan"),
-        "wrong_accepted": len(ok) - len(good),
-        "time_per_query_s": float(np.mean([q.time_s for q in run.queries])) if n else 0.0,
-        "extract_per_query_s": float(np.mean([q.extract_s for q in run.queries]))
-        if n and all(q.extract_s is not None for q in run.queries) else float("nan"),
-        "map_mb": float(np.mean([q.map_mb for q in run.queries]))
-        if n and all(q.map_mb is not None for q in run.queries) else float("nan"),
-    }
-
-
-def save_records(path: Path, records: Iterable[RunRecord]) -> None:
-    write_text_atomic(path, json.dumps([asdict(r) for r in records], indent=1,
-                                       default=_json_default))
-
-
-def load_records(path: Path) -> list[RunRecord]:
-    try:
-        data = json.loads(Path(path).read_text())
-        return [RunRecord(**{**r, "queries": [QueryRecord(**q) for q in r["queries"]]})
-                for r in data]
-    except (OSError, ValueError, TypeError, KeyError) as err:
-        raise DgclocError(f"not a benchmark records file ({err})", path) from None
-
-
-def _json_default(value):
-    return None if isinstance(value, float) and not np.isfinite(value) else str(value)
-
-
 def main(
     shared: Path,
     output: Path,
@@ -486,8 +328,6 @@ def main(
     ``dgcgnn+adapt<N>steps``). The prepared scenes (reference SfM, fold maps) live in
     ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
-    from .benchmark_report import write_report
-
     for name in matcher_names:  # unknown matchers, detectors and mismatches: refused now
         base, detector = label_parts(name)
         extract_stage.ExtractConfig(detector=detector)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from .benchmark import (
+from .benchmark_records import (
     PRECISION_THRESHOLD,
     THRESHOLDS,
     QueryRecord,

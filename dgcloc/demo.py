@@ -25,10 +25,14 @@ from . import features as extract_stage
 from . import layout, matchers, scene_map
 from . import match as match_stage
 from . import pairs as pairs_stage
+from .benchmark_records import summarize
+from .benchmark_scenes import select_scenes
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import camera_center
 from .io.atomic import atomic_path, write_text_atomic
-from .io.features import features_provenance, open_h5, read_features_many
+from .io.colmap import read_model
+from .io.features import features_provenance, read_features_many
+from .io.h5 import open_h5
 from .io.matches import write_query_matches
 from .localize import localize_query, write_pose_outputs
 from .pipeline import RunConfig, holdout_queries, run_facts
@@ -113,7 +117,7 @@ def sacre_coeur(
 
     t = time.perf_counter()
     console.print("[bold]3/5[/] descriptor-free map")
-    model = scene_map.read_model(model_dir)
+    model = read_model(model_dir)
     full_map = scene_map.build_map(model, feature_path, progress=False)
     features_prov = features_provenance(feature_path)
     full_map.provenance = Provenance.create(
@@ -227,7 +231,7 @@ def capture_case(
     when the shared data folder is not there."""
     from . import benchmark
 
-    scene = benchmark.select_scenes([CAPTURE_SCENE])[0]
+    scene = select_scenes([CAPTURE_SCENE])[0]
     if shared is None or not scene.images(shared).is_dir():
         where = "no shared data folder given" if shared is None else f"{shared} has no {scene.path}"
         console.print(f"  skipped: {where}. With the project's shared/ folder beside the checkout "
@@ -241,7 +245,7 @@ def capture_case(
                                dict(matcher_options or {}), progress)
     summary = {}
     for run in runs:
-        s = benchmark.summarize(run, default_for(run.matcher))
+        s = summarize(run, default_for(run.matcher))
         summary[run.matcher] = s
         console.print(
             f"  {run.matcher:10s} accepted {s['accepted']}/{s['queries']} poses, "

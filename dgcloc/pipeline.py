@@ -34,6 +34,7 @@ from .errors import DgclocError
 from .evaluation import DEFAULT_THRESHOLDS, check_gt_coverage, evaluate_poses
 from .geometry import Camera, Rigid3d
 from .io.atomic import write_text_atomic
+from .io.colmap import read_model
 from .io.features import list_h5_names
 from .io.text import read_pairs, read_poses, read_query_list, write_poses, write_query_list
 from .localize import localize_all, write_pose_outputs
@@ -118,7 +119,7 @@ def holdout_queries(
 
     ``model`` is the model already read from ``model_dir``, so a run reads it once.
     """
-    rec = model if model is not None else scene_map.read_model(model_dir)
+    rec = model if model is not None else read_model(model_dir)
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
     cameras, poses = {}, {}
     for name in names:
@@ -183,7 +184,7 @@ def run(
         raise DgclocError("give either --queries or --holdout, not both")
     model = None  # the COLMAP model, read once for the whole run
     if holdout:
-        model = scene_map.read_model(sfm)
+        model = read_model(sfm)
         query_cams, gt_poses = holdout_queries(sfm, holdout, model)
     elif queries is not None:
         query_cams = read_query_list(queries)
@@ -196,7 +197,7 @@ def run(
     if pairs is not None:
         retrieval = pairs_stage.for_queries(read_pairs(pairs), query_cams, pairs)
     if model is None:
-        model = scene_map.read_model(sfm)
+        model = read_model(sfm)
     db_names = sorted(im.name for im in model.images.values() if im.has_pose)
     db_names = [n for n in db_names if n not in set(holdout)]
     in_model = sorted(set(query_cams) & set(db_names))

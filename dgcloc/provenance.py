@@ -22,6 +22,7 @@ import h5py
 
 from . import __version__
 from .errors import DgclocError
+from .io.h5 import open_h5
 
 H5_ATTRIBUTE = "dgcloc_provenance"
 
@@ -100,8 +101,6 @@ def read_h5(fd: h5py.File, path: Path, stage: str) -> Provenance:
 
 
 def read_h5_file(path: Path, stage: str) -> Provenance:
-    from .io.features import open_h5
-
     with open_h5(path, "r") as fd:
         return read_h5(fd, Path(path), stage)
 

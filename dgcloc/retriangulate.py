@@ -36,6 +36,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d, camera_center
+from .io.colmap import read_model
 from .io.features import Features, read_features_many
 from .options import COUNT, NON_NEGATIVE_INT, POSITIVE, bounded, check_fields
 
@@ -255,7 +256,6 @@ def retriangulate_model(rec: pycolmap.Reconstruction, feature_path: Path, detect
                         progress: bool = True) -> pycolmap.Reconstruction:
     """The model re-triangulated on the features' keypoints, without the ``exclude`` images
     (held-out queries contribute neither matches nor points)."""
-    from .scene_map import read_model
 
     names = sorted(im.name for im in rec.images.values()
                    if im.has_pose and im.name not in set(exclude))

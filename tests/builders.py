@@ -4,7 +4,8 @@ import numpy as np
 
 from dgcloc import provenance, scene_map
 from dgcloc.geometry import Camera
-from dgcloc.io.features import Features, open_h5, write_features
+from dgcloc.io.features import Features, write_features
+from dgcloc.io.h5 import open_h5
 from dgcloc.scene_map import SceneMap
 
 # The provenance of hand-built features files: not from an image folder.

@@ -8,10 +8,11 @@ import pytest
 from conftest import shared_path
 
 from dgcloc import benchmark, scene_map
-from dgcloc.benchmark import QueryRecord, RunRecord, merge_folds, select_scenes, summarize
+from dgcloc.benchmark_records import QueryRecord, RunRecord, load_records, merge_folds, summarize
+from dgcloc.benchmark_scenes import select_scenes
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera, Rigid3d
-from dgcloc.scene_map import read_model
+from dgcloc.io.colmap import read_model
 from dgcloc.sfm import triangulate
 from dgcloc.verification import VerifyConfig
 
@@ -78,7 +79,7 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
                         matcher_names=["sift-nn", "lighterglue", "lighterglue+full"],
                         matcher_options={"lighterglue+full": {"depth_confidence": -1}},
                         solvers=["opencv"], folds=1, progress=False)
-    prepared = benchmark.prepare(benchmark.select_scenes(["et"])[0], shared,
+    prepared = benchmark.prepare(select_scenes(["et"])[0], shared,
                                  tmp_path / "scenes" / "et", 0, progress=False)  # cached
     reference = read_model(tmp_path / "scenes" / "et" / "reference" / "model")
     names = sorted(im.name for im in reference.images.values() if im.has_pose)
@@ -98,7 +99,7 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
 
     assert "## Summary, validation scenes (et)" in md.read_text()
     assert (tmp_path / "benchmark.png").stat().st_size > 10_000
-    records = merge_folds(benchmark.load_records(tmp_path / "records.json"))
+    records = merge_folds(load_records(tmp_path / "records.json"))
     assert {r.matcher for r in records} == {"sift-nn", "lighterglue", "lighterglue+full"}
     for record in records:  # XFeat: its own features, re-triangulated map and retrieval
         assert len(record.queries) == len(prepared.queries)  # a labelled variant runs once

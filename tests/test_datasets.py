@@ -25,11 +25,12 @@ from dgcloc.datasets import (
 from dgcloc.datasets.model_arrays import ModelArrays
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera, Rigid3d, camera_center, rotation_angle_deg
+from dgcloc.io.colmap import read_model
 from dgcloc.io.features import features_provenance, read_features
 from dgcloc.io.text import read_pairs, read_poses, read_query_list
 from dgcloc.matchers.sift_nn import SiftNNConfig, match_descriptors
 from dgcloc.pnp import confs
-from dgcloc.scene_map import build_map, read_model
+from dgcloc.scene_map import build_map
 
 STAIRS = ("data", "real", "7scenes_stairs_kapture")
 CALIB = rgbd.GOMATCH_7SCENES

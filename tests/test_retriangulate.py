@@ -84,7 +84,8 @@ def test_whole_run_on_xfeat_retriangulates_the_map(tmp_path):
     conf = RunConfig(matcher="lighterglue", topk=3)
     out = run(tmp_path, root / "images", root / "reconstruction", holdout=["02.jpg"],
               conf=conf, progress=False)
-    from dgcloc.scene_map import SceneMap, read_model
+    from dgcloc.io.colmap import read_model
+    from dgcloc.scene_map import SceneMap
 
     model = read_model(tmp_path / "model-xfeat")
     assert "02.jpg" not in {im.name for im in model.images.values()}

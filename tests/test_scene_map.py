@@ -7,6 +7,7 @@ from conftest import shared_path
 from dgcloc import features, scene_map
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera
+from dgcloc.io.colmap import read_model
 from dgcloc.io.features import read_features
 from dgcloc.pairs import covisibility_pairs
 from dgcloc.scene_map import SceneMap, mutual_nearest_neighbours
@@ -60,11 +61,11 @@ def test_model_without_points_is_rejected(tmp_path):
     rec = pycolmap.Reconstruction()
     rec.write(tmp_path)
     with pytest.raises(DgclocError, match="no 3D points"):
-        scene_map.read_model(tmp_path)
+        read_model(tmp_path)
     with pytest.raises(DgclocError, match="no COLMAP model"):
-        scene_map.read_model(tmp_path / "..")
+        read_model(tmp_path / "..")
     with pytest.raises(DgclocError, match="not found"):
-        scene_map.read_model(tmp_path / "missing")
+        read_model(tmp_path / "missing")
 
 
 def test_not_a_map_file(tmp_path):
@@ -80,7 +81,7 @@ def test_build_map_on_real_colmap_model(tmp_path):
     root = shared_path("data", "real", "maupertuis_colmap_kapture")
     fpath = tmp_path / "features.h5"
     features.main(root / "images", fpath, progress=False)
-    rec = scene_map.read_model(root / "reconstruction")
+    rec = read_model(root / "reconstruction")
     m = scene_map.build_map(rec, fpath, exclude=["01.jpg"], progress=False)
     strict = scene_map.build_map(rec, fpath, exclude=["01.jpg"], progress=False, max_align_px=2)
     assert m.image_names == ["00.jpg", "02.jpg", "03.jpg"]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from dgcloc.benchmark import QueryRecord, RunRecord
+from dgcloc.benchmark_records import QueryRecord, RunRecord
 from dgcloc.verification import FLOOR, VerifyConfig
 
 SCRIPT = Path(__file__).resolve().parents[1] / "pipelines" / "localization_benchmark" \

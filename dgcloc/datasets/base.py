@@ -14,7 +14,8 @@ from typing import Literal
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
-from ..scene_map import SceneMap, map_of_model, read_model
+from ..io.colmap import read_model
+from ..scene_map import SceneMap, map_of_model
 
 Route = Literal["sfm", "depth"]
 

@@ -18,6 +18,7 @@ import numpy as np
 from ..errors import DgclocError
 from ..geometry import Camera
 from ..provenance import Provenance, read_h5_file
+from .h5 import open_h5
 
 
 @dataclass
@@ -64,15 +65,6 @@ def check_image_size(name: str, camera: Camera, features: Features, path: Path) 
         raise DgclocError(
             f"query {name!r}: the query list gives a {size[0]}x{size[1]} camera, but the image "
             f"was {features.image_size[0]}x{features.image_size[1]} when extracted", path)
-
-
-def open_h5(path: Path, mode: str) -> h5py.File:
-    try:
-        return h5py.File(path, mode, libver="latest")
-    except (OSError, ValueError) as err:
-        if mode == "r" and not Path(path).exists():
-            raise DgclocError("file not found", path) from None
-        raise DgclocError(f"cannot open HDF5 file ({err})", path) from None
 
 
 def write_features(fd: h5py.File, name: str, features: Features) -> None:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
-from .features import open_h5
+from .h5 import open_h5
 
 
 @dataclass

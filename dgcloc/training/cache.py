@@ -24,7 +24,7 @@ import h5py
 from rich.progress import Progress
 
 from ..errors import DgclocError
-from ..io.features import open_h5
+from ..io.h5 import open_h5
 from .cache_format import check_format, group_name, init_file, write_sample
 from .samples import MatchingSample
 

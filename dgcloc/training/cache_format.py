@@ -22,7 +22,7 @@ import h5py
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
 from ..io.atomic import atomic_path
-from ..io.features import open_h5
+from ..io.h5 import open_h5
 from .samples import MatchingSample
 
 CACHE_FORMAT = "dgcloc-training-samples"

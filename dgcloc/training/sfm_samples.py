@@ -34,9 +34,10 @@ import scipy.sparse
 from ..errors import DgclocError
 from ..features import ExtractConfig, extract_features, read_image_rgb
 from ..geometry import Camera, Rigid3d
+from ..io.colmap import read_model
 from ..io.features import Features
 from ..io.safe_load import first_line
-from ..scene_map import align_to_keypoints, read_model
+from ..scene_map import align_to_keypoints
 from .pair_selection import PairSelection
 from .samples import (
     MatchingSample,

@@ -16,6 +16,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from dgcloc import benchmark
+from dgcloc.benchmark_records import QueryRecord, RunRecord, load_records, merge_folds, save_records
+from dgcloc.benchmark_scenes import SCENES as BENCHMARK_SCENES
 from dgcloc.evaluation import pose_error
 from dgcloc.guided import GuidedConfig
 from dgcloc.io.features import read_features
@@ -26,16 +28,16 @@ from dgcloc.match import load_inputs
 from dgcloc.pnp import confs
 from dgcloc.verification import VerifyConfig
 
-SCENES = {s.name: s for s in benchmark.SCENES}
+SCENES = {s.name: s for s in BENCHMARK_SCENES}
 
 
 def relocalize(source: Path, matcher: str, conf: GuidedConfig,
-               scene_cache: Path | None = None) -> list[benchmark.RunRecord]:
+               scene_cache: Path | None = None) -> list[RunRecord]:
     """The guided runs of ``matcher`` for every fold of the benchmark output ``source``."""
     source = Path(source)
     scene_cache = scene_cache or source / "scenes"
     original = {(r.scene, r.solver): {q.name: q for q in r.queries}
-                for r in benchmark.merge_folds(benchmark.load_records(source / "records.json"))
+                for r in merge_folds(load_records(source / "records.json"))
                 if r.matcher == matcher}
     records = []
     for fold_dir in sorted(source.glob("runs/*/fold*")):
@@ -43,13 +45,15 @@ def relocalize(source: Path, matcher: str, conf: GuidedConfig,
         prepared = benchmark.prepare(scene, shared_folder(), scene_cache / scene.name,
                                      int(fold_dir.name.removeprefix("fold")), progress=False)
         matches_path = fold_dir / f"matches-{matcher}.h5"
-        if prepared is None or not matches_path.exists():
-            continue
+        recorded = original.get((scene.name, "opencv"), {})
+        if prepared is None or not matches_path.exists() \
+                or not set(prepared.queries) <= set(recorded):
+            continue  # a fold the source run has not finished
         _, smap = load_inputs(fold_dir / "features.h5", fold_dir / "map.h5")
         matches = read_all_matches(matches_path)
         for solver in ("opencv", "pycolmap"):
             pnp = replace(confs["default"], solver=solver)
-            run = benchmark.RunRecord(scene.name, scene.split, f"{matcher}+guided", solver,
+            run = RunRecord(scene.name, scene.split, f"{matcher}+guided", solver,
                                       prepared.depth)
             for name, camera in prepared.queries.items():
                 features = read_features(fold_dir / "features.h5", name,
@@ -58,7 +62,7 @@ def relocalize(source: Path, matcher: str, conf: GuidedConfig,
                                    VerifyConfig(enabled=False), guided=conf)
                 before = original[(scene.name, solver)][name]
                 err = pose_error(name, r.estimate, prepared.gt[name])
-                run.queries.append(benchmark.QueryRecord(
+                run.queries.append(QueryRecord(
                     name, r.estimate is not None, err.center_error / prepared.depth,
                     err.rotation_deg, None if r.verification is None else r.verification.to_dict(),
                     r.num_matches, before.time_s + r.time_s, before.extract_s, before.map_mb))
@@ -75,7 +79,7 @@ def main() -> None:
     args = parser.parse_args()
     records = relocalize(args.source, args.matcher, GuidedConfig(), args.scene_cache)
     args.output.mkdir(parents=True, exist_ok=True)
-    benchmark.save_records(args.output / "records.json", records)
+    save_records(args.output / "records.json", records)
     print(f"{sum(len(r.queries) for r in records)} query results → {args.output}/records.json")
 
 

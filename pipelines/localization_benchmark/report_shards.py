@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dgcloc.benchmark import load_records, merge_folds, save_records
+from dgcloc.benchmark_records import load_records, merge_folds, save_records
 from dgcloc.benchmark_report import write_report
 from dgcloc.errors import DgclocError
 

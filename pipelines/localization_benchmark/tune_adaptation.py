@@ -26,7 +26,7 @@ import numpy as np
 
 from dgcloc import benchmark, layout
 from dgcloc.adapt import AdaptConfig
-from dgcloc.benchmark import THRESHOLDS, accepted, load_records, merge_folds, within
+from dgcloc.benchmark_records import THRESHOLDS, accepted, load_records, merge_folds, within
 from dgcloc.verification import default_for
 
 LATER_LAYERS = ("transport_cost", "pos_encoder", "color_encoder", "global_graph", "init_layers")

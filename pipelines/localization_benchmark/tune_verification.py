@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from dgcloc import confidence
-from dgcloc.benchmark import PRECISION_THRESHOLD, SCENES, RunRecord, load_records, merge_folds
+from dgcloc.benchmark_records import PRECISION_THRESHOLD, RunRecord, load_records, merge_folds
+from dgcloc.benchmark_scenes import SCENES
 from dgcloc.io.atomic import write_text_atomic
 from dgcloc.verification import ADAPTED, FLOOR, Verification, VerifyConfig, rule_family
 

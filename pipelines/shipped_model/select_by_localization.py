@@ -21,7 +21,8 @@ import json
 from pathlib import Path
 
 from dgcloc import benchmark, layout
-from dgcloc.benchmark import THRESHOLDS, accepted, load_records, merge_folds, select_scenes, within
+from dgcloc.benchmark_records import THRESHOLDS, accepted, load_records, merge_folds, within
+from dgcloc.benchmark_scenes import select_scenes
 from dgcloc.errors import DgclocError
 from dgcloc.verification import default_for
 
