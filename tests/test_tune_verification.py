@@ -67,7 +67,7 @@ def test_leave_one_scene_out_counts_what_the_held_out_scene_would_accept(tune):
             run("b", [pose("b1", True, 30), pose("b2", True, 15)])]
     (choice,) = tune.tune(runs)
     assert choice.cv_by_scene == {"a": 1, "b": 0} and choice.cv_false_accepts == 1
-    assert choice.rule.min_inliers == 100 and choice.wrong_every_pose == 1
+    assert choice.rule.min_inliers == max(tune.MIN_INLIERS) and choice.wrong_every_pose == 1
     assert choice.margin == tune.MARGINS[-1]  # no margin helps: the false accept is reported
 
 
@@ -101,17 +101,16 @@ def test_groups_pool_adapted_weights_and_keep_cost_variants_apart(tune):
 def test_the_margin_grows_until_leave_one_scene_out_is_clean(tune):
     """a: right 62, wrong 40 inliers; b: right 120, wrong 65. With 20 %: a alone gives 60 (50
     loosens to 40, which accepts a's wrong pose; 80 loses the right 62), which accepts b's 65:
-    one false accept. With 35 %: a alone has no clean rule that keeps 62 (60 loosens to 39),
-    so the strictest, 100, which refuses b's 65; b alone has none clean (100 loosens to 65), so
-    the strictest corner, which refuses a's 40. Chosen on both with 35 %: nothing is clean
-    (100 loosens to 65), so the strictest corner."""
+    one false accept. With 35 %: no rule clean with it keeps a's 62 (60 loosens to 39), and
+    none keeps b's 120 alone (100 loosens to 65), so each side gets the strictest rule, which
+    refuses the other's wrong pose. Chosen on both with 35 %: the strictest again."""
     runs = [run("a", [pose("a1", True, 62), pose("a2", False, 40)]),
             run("b", [pose("b1", True, 120), pose("b2", False, 65)])]
     poses = tune.Poses.of(runs)
     assert tune.choose(poses, ["a"], 0.2).min_inliers == 60
     assert tune.leave_one_scene_out(poses, 0.2)[0] == {"a": 0, "b": 1}
-    assert tune.choose(poses, ["a"], 0.35).min_inliers == 100
+    assert tune.choose(poses, ["a"], 0.35).min_inliers == max(tune.MIN_INLIERS)
     assert tune.leave_one_scene_out(poses, 0.35)[0] == {"a": 0, "b": 0}
     (choice,) = tune.tune(runs)
     assert choice.margin == 0.35 and choice.cv_false_accepts == 0
-    assert choice.rule.min_inliers == 100
+    assert choice.rule.min_inliers == max(tune.MIN_INLIERS)

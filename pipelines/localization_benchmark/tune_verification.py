@@ -14,7 +14,8 @@ rules of their own), except that scene-adapted weights (``dgcgnn+adapt5min``, â€
 * otherwise, among the grid's rules (every one at least as strict as the floor) that accept no
   wrong pose with any solver *and stay clean when every threshold moves 20 % toward loose*, the
   one with the most recall at (1 % of depth, 2Â°), mean over the solvers; a tie goes to the
-  strictest (more inliers, then more coverage, then a smaller rival ratio);
+  strictest (more inliers, then more coverage, then a smaller rival ratio). Where no clean rule
+  keeps the 20 %, the same among the clean rules that keep the largest margin any of them does;
 * **leave-one-scene-out**: the same choice on all validation scenes but one, scored on the one
   left out; the wrong poses it accepts there, summed over the scenes and solvers, are the
   cross-validated false accepts reported beside the rule. Where the 20 % margin leaves any, the
@@ -44,12 +45,13 @@ from dgcloc.benchmark_scenes import SCENES
 from dgcloc.io.atomic import write_text_atomic
 from dgcloc.verification import ADAPTED, FLOOR, Verification, VerifyConfig, rule_family
 
-MIN_INLIERS = (12, 16, 20, 25, 30, 40, 50, 60, 80, 100)
-MIN_COVERAGE = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3)
-MAX_RIVAL_RATIO = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3)
+MIN_INLIERS = (12, 16, 20, 25, 30, 40, 50, 60, 80, 100, 150, 200, 300)
+MIN_COVERAGE = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)
+MAX_RIVAL_RATIO = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)
 # A chosen rule stays clean with every threshold this much looser: 20 % first, more where
 # leave-one-scene-out still finds a false accept with it.
 MARGINS = (0.2, 0.35, 0.5)
+TOLERANCES = (0.0, 0.05, 0.1, *MARGINS)  # margins a clean rule is scored by when none keeps 20 %
 RECALL = (0.01, 2.0)
 
 
@@ -138,16 +140,18 @@ def strictness(rule: VerifyConfig) -> tuple:
 
 def choose(poses: Poses, scenes: Sequence[str], margin: float = MARGINS[0]) -> VerifyConfig:
     """The rule for ``scenes``: the floor when they hold no wrong estimate; else the grid rule
-    with the most recall among those clean with ``margin`` (the strictest corner when none
-    is)."""
+    with the most recall among those clean with ``margin``; failing that, among the clean
+    rules that keep the largest margin any does; the strictest corner when none is clean."""
     where = np.isin(poses.scene, list(scenes))
     if poses.wrong(VerifyConfig(enabled=False), where) == 0:
         return FLOOR
     rules = grid()
-    clean = [r for r in rules
-             if poses.wrong(r, where) == 0 and poses.wrong(r.loosened(margin), where) == 0]
+    clean = [r for r in rules if poses.wrong(r, where) == 0]
     if not clean:
         return max(rules, key=strictness)
+    kept = {r: max(m for m in TOLERANCES if poses.wrong(r.loosened(m), where) == 0)
+            for r in clean}
+    clean = [r for r in clean if kept[r] >= min(margin, max(kept.values()))]
     return max(clean, key=lambda r: (round(poses.recall(r, where), 9), strictness(r)))
 
 
