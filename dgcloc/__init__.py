@@ -4,10 +4,9 @@ from pathlib import Path
 
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d
+from .layout import DEFAULT_WEIGHTS, default_weights
 
 __version__ = "0.1.0"
-
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "dgcgnn_dgcloc.pt"
 
 
 def load_matcher(path: str | Path | None = None, device: str = "cpu"):
@@ -18,11 +17,7 @@ def load_matcher(path: str | Path | None = None, device: str = "cpu"):
     """
     from .model import load_matcher as _load
 
-    if path is None:
-        if not DEFAULT_WEIGHTS.exists():
-            raise DgclocError("no default DGC-GNN weights are shipped yet; give a weights path")
-        path = DEFAULT_WEIGHTS
-    return _load(path, device)
+    return _load(default_weights() if path is None else path, device)
 
 
 __all__ = ["Camera", "DEFAULT_WEIGHTS", "DgclocError", "Rigid3d", "__version__", "load_matcher"]

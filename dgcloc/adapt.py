@@ -23,6 +23,7 @@ from rich.console import Console
 
 from .errors import DgclocError
 from .io.atomic import write_text_atomic
+from .layout import DEFAULT_WEIGHTS
 from .options import (
     COUNT,
     NON_NEGATIVE_INT,
@@ -82,8 +83,6 @@ class AdaptConfig:
                               f"{self.pairs_per_image}")
 
     def start_weights(self) -> Path:
-        from . import DEFAULT_WEIGHTS
-
         path = Path(self.weights) if self.weights is not None else DEFAULT_WEIGHTS
         if not path.is_file():
             raise DgclocError("weights to adapt not found", path)

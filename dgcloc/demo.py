@@ -55,9 +55,7 @@ def scene_scale(cam_centers: np.ndarray) -> float:
 
 def default_matchers() -> list[str]:
     """The SIFT baseline, with DGC-GNN beside it when its weights ship (docs/model_card.md)."""
-    from . import DEFAULT_WEIGHTS
-
-    return ["sift-nn", "dgcgnn"] if DEFAULT_WEIGHTS.exists() else ["sift-nn"]
+    return ["sift-nn", "dgcgnn"] if layout.DEFAULT_WEIGHTS.exists() else ["sift-nn"]
 
 
 def main(

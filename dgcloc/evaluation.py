@@ -23,7 +23,7 @@ import numpy as np
 
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Rigid3d, camera_center, rotation_angle_deg
-from dgcloc.log import logger
+from dgcloc.log import logger, plural
 
 FORMAT = "dgcloc.evaluation/1"
 QUANTILES = (0.25, 0.5, 0.75)
@@ -402,7 +402,7 @@ def matching_precision(n_inliers: Sequence[int], n_matches: Sequence[int]) -> fl
     mat = np.asarray(n_matches, dtype=np.float64).ravel()
     if inl.shape != mat.shape:
         raise ValueError(
-            f"{_plural(inl.size, 'inlier count')} for {_plural(mat.size, 'match count')}"
+            f"{plural(inl.size, 'inlier count')} for {plural(mat.size, 'match count')}"
         )
     if inl.size == 0:
         return math.nan
@@ -410,10 +410,6 @@ def matching_precision(n_inliers: Sequence[int], n_matches: Sequence[int]) -> fl
         raise ValueError("inlier counts must lie between 0 and the match count")
     ratio = np.divide(inl, mat, out=np.zeros_like(inl), where=mat > 0)
     return 100.0 * float(np.mean(ratio))
-
-
-def _plural(n: int, singular: str, plural: str | None = None) -> str:
-    return f"{n} {singular if n == 1 else plural or singular + 's'}"
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -28,6 +28,15 @@ DATA_ENV = "DGCLOC_DATA"
 SHARED_ENV = "DGCLOC_SHARED"
 DATA_DIR = Path("datasets")
 OUTPUTS_DIR = Path("outputs")
+# The DGC-GNN weights shipped inside the package (docs/model_card.md).
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "dgcgnn_dgcloc.pt"
+
+
+def default_weights() -> Path:
+    """The shipped weights file, refused in one line in a build that lacks it."""
+    if not DEFAULT_WEIGHTS.exists():
+        raise DgclocError("no default DGC-GNN weights are shipped yet; give a weights path")
+    return DEFAULT_WEIGHTS
 
 
 def covisibility_pairs(topk: int) -> str:

@@ -21,7 +21,7 @@ from rich.console import Console
 from rich.progress import track
 
 from .errors import DgclocError
-from .evaluation import check_gt_coverage, evaluate_poses
+from .evaluation import Evaluation, check_gt_coverage, evaluate_poses
 from .features import detector_of
 from .geometry import Camera
 from .guided import GuidedConfig, guided_pass
@@ -29,12 +29,11 @@ from .io.atomic import write_text_atomic
 from .io.features import Features, check_image_size, read_features
 from .io.matches import QueryMatches, read_all_matches
 from .io.text import read_poses, read_query_list, write_poses
-from .layout import MAP, log_for, report_dir_for
-from .match import load_inputs, point_index_by_id
-from .pnp import PnPConfig, PoseResult, confs, estimate_pose
+from .layout import MAP, log_for
+from .match import point_index_by_id
+from .pnp import PnPConfig, PoseResult, confs, estimate_pose, localized
 from .provenance import Provenance, file_digest, read_h5_file, require_input
-from .report import localized, print_report, write_report
-from .scene_map import SceneMap
+from .scene_map import SceneMap, load_inputs
 from .verification import VerifyConfig, default_for, support_images
 from .verification import verify as verify_pose
 
@@ -44,7 +43,7 @@ class LocalizeOutputs:
     poses: Path
     log: Path
     results: list[PoseResult]
-    report: Path | None = None  # report.md, with ground truth
+    evaluation: Evaluation | None = None  # with ground truth; the report stage writes it
 
 
 def recorded_queries(matches_path: Path) -> dict[str, Camera]:
@@ -184,7 +183,6 @@ def main(
     conf: PnPConfig | str = "default",
     verify: VerifyConfig | None = None,
     gt: Path | None = None,
-    units: str = "scene units",
     progress: bool = True,
     console: Console | None = None,
 ) -> LocalizeOutputs:
@@ -193,7 +191,8 @@ def main(
     ``queries`` is a query list (or its cameras); by default the cameras the matches file
     records. ``conf`` is a :class:`PnPConfig` or a preset name (:data:`dgcloc.pnp.confs`);
     ``verify`` defaults to the matcher's rule. With ``gt`` (checked to cover every query
-    before anything runs) the poses are also evaluated into ``report-<tag>/`` beside them.
+    before anything runs) the poses are also evaluated (``LocalizeOutputs.evaluation``), for
+    the report stage to write.
     """
     console = console or Console()
     conf = confs[conf] if isinstance(conf, str) else conf
@@ -213,10 +212,6 @@ def main(
     console.print(f"{localized(results)} → {poses} (log {log})")
     if gt_poses is None:
         return LocalizeOutputs(poses, log, results)
-    title = "dgcloc localize"
     evaluation = evaluate_poses({r.name: r.cam_from_world for r in results}, gt_poses,
                                 list(cameras), gt_path=gt)
-    paths = write_report(evaluation, report_dir_for(poses), title=title, units=units)
-    print_report(evaluation, title=title, units=units, console=console)
-    console.print(f"report: {paths['md']}")
-    return LocalizeOutputs(poses, log, results, paths["md"])
+    return LocalizeOutputs(poses, log, results, evaluation)

@@ -9,3 +9,8 @@ from __future__ import annotations
 import logging
 
 logger = logging.getLogger("dgcloc")
+
+
+def plural(count: int, one: str, many: str | None = None) -> str:
+    """``1 query``, ``3 queries``: counts in messages (``many`` defaults to ``one`` + s)."""
+    return f"{count} {one if count == 1 else many or one + 's'}"

@@ -15,18 +15,16 @@ from .io.atomic import atomic_path
 from .io.features import (
     Features,
     check_image_size,
-    features_provenance,
     open_h5,
     read_features,
     read_features_many,
 )
 from .io.matches import QueryMatches, write_query_matches
-from .layout import MAP
 from .log import logger
 from .matchers.base import DatabaseView, Matcher, QueryView, describe_matcher
 from .options import COUNT, check_number
-from .provenance import Provenance, fingerprint, require_input, write_h5
-from .scene_map import SceneMap
+from .provenance import Provenance, fingerprint, write_h5
+from .scene_map import SceneMap, load_inputs
 
 
 def query_view(name: str, features: Features, camera: Camera) -> QueryView:
@@ -141,17 +139,6 @@ def provenance(
          "queries": {n: c.to_tokens() for n, c in queries.items()}},
         {"features": features.fingerprint, "map": scene_map.provenance.fingerprint},
     )
-
-
-def load_inputs(feature_path: Path, map_path: Path | SceneMap) -> tuple[Provenance, SceneMap]:
-    """The features file's provenance and the map, refused unless made from that file."""
-    scene_map = map_path if isinstance(map_path, SceneMap) else SceneMap.load(map_path)
-    if scene_map.provenance is None:
-        raise DgclocError("the map has no provenance record (build it with `dgcloc map`)")
-    features = features_provenance(feature_path)
-    where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
-    require_input(scene_map.provenance, where, "features", features, Path(feature_path))
-    return features, scene_map
 
 
 def main(

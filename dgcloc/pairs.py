@@ -21,9 +21,8 @@ from scipy.cluster.vq import kmeans2
 from .errors import DgclocError
 from .io.features import features_provenance, read_features_many
 from .io.text import write_pairs
-from .match import load_inputs
 from .options import COUNT, check_number
-from .scene_map import SceneMap
+from .scene_map import SceneMap, load_inputs
 
 
 @dataclass(frozen=True)

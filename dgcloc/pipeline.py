@@ -38,11 +38,11 @@ from .io.colmap import read_model
 from .io.features import list_h5_names
 from .io.text import read_pairs, read_poses, read_query_list, write_poses, write_query_list
 from .localize import localize_all, write_pose_outputs
-from .log import logger
+from .log import logger, plural
 from .options import COUNT, POSITIVE, bounded, check_fields
 from .pnp import PnPConfig, PoseResult, configure
 from .provenance import existing_fingerprint, file_digest, fingerprint
-from .report import JSON_NAME, plural, print_report, write_report
+from .report import JSON_NAME, print_report, write_report
 from .scene_map import SceneMap
 from .verification import VerifyConfig, default_for
 

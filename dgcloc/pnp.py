@@ -12,7 +12,7 @@ matching benchmark and the trainer use them too.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
@@ -23,6 +23,7 @@ import pycolmap
 from .confidence import pose_confidence
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d
+from .log import plural
 from .options import (
     COUNT,
     NON_NEGATIVE_INT,
@@ -140,6 +141,12 @@ class PoseResult:
             "confidence": pose_confidence(self.verification),
             "rejected_cam_from_world": _pose_record(self.rejected_pose),
         }
+
+
+def localized(results: Sequence[PoseResult]) -> str:
+    """``localized 3 of 5 queries``: the line every localization prints of its results."""
+    n_ok = sum(r.success for r in results)
+    return f"localized {n_ok} of {plural(len(results), 'query', 'queries')}"
 
 
 def _pose_record(pose: Rigid3d | None) -> dict | None:

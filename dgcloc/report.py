@@ -81,16 +81,6 @@ def main(
     return paths
 
 
-def plural(n: int, one: str, many: str) -> str:
-    return f"{n} {one if n == 1 else many}"
-
-
-def localized(results: Sequence) -> str:
-    """``localized 3 of 5 queries``: the line every localization prints of its results."""
-    n_ok = sum(r.success for r in results)
-    return f"localized {n_ok} of {plural(len(results), 'query', 'queries')}"
-
-
 def write_report(
     evaluation: Evaluation,
     out_dir: Path,

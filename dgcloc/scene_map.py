@@ -27,8 +27,9 @@ from .io.atomic import atomic_path
 from .io.colmap import read_model
 from .io.features import features_provenance, read_features
 from .io.h5 import open_h5
+from .layout import MAP
 from .options import POSITIVE, check_number
-from .provenance import Provenance, file_digest, read_h5, write_h5
+from .provenance import Provenance, file_digest, read_h5, require_input, write_h5
 
 MAP_FORMAT = "dgcloc-map"
 MAP_VERSION = 3
@@ -247,6 +248,17 @@ class SceneMap:
                 )
             except (KeyError, ValueError) as err:
                 raise DgclocError(f"corrupt map file ({err})", path) from None
+
+
+def load_inputs(feature_path: Path, map_path: Path | SceneMap) -> tuple[Provenance, SceneMap]:
+    """The features file's provenance and the map, refused unless made from that file."""
+    smap = map_path if isinstance(map_path, SceneMap) else SceneMap.load(map_path)
+    if smap.provenance is None:
+        raise DgclocError("the map has no provenance record (build it with `dgcloc map`)")
+    features = features_provenance(feature_path)
+    where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
+    require_input(smap.provenance, where, "features", features, Path(feature_path))
+    return features, smap
 
 
 def mutual_nearest_neighbours(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

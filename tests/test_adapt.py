@@ -15,7 +15,7 @@ from dgcloc.model import load_matcher, read_adaptation
 from dgcloc.provenance import file_digest
 from dgcloc.scene_map import model_digest
 from dgcloc.training.cache_format import read_samples
-from dgcloc.verification import DEFAULTS
+from dgcloc.verification import default_for
 
 RECIPE = adapt.AdaptConfig(batch_size=1, pairs_per_image=1, checkpoint_every=1, threads=1)
 
@@ -107,7 +107,7 @@ def test_whole_run_adapts_before_matching(maupertuis, tmp_path):
     assert record["holdout"] == ["02.jpg"] and record["images"] == 3
     matches = read_h5_file(tmp_path / "matches-dgcgnn.h5", "match")
     assert matches.settings["matcher"]["weights_sha256"] == file_digest(adapted[0])
-    assert json.loads(out.log.read_text())["verify"] == asdict(DEFAULTS["dgcgnn+adapt"])
+    assert json.loads(out.log.read_text())["verify"] == asdict(default_for("dgcgnn", adapted=True))
     with pytest.raises(DgclocError, match="--adapt-minutes adapts DGC-GNN"):
         RunConfig(matcher="sift-nn", adapt_minutes=1.0)
 

@@ -113,10 +113,9 @@ def test_dgcgnn_matcher_needs_weights(tmp_path, monkeypatch):
     """Without shipped weights (a build that lacks them) the matcher says so in one line."""
     import pytest
 
-    import dgcloc
-    from dgcloc import DgclocError
+    from dgcloc import DgclocError, layout
 
-    monkeypatch.setattr(dgcloc, "DEFAULT_WEIGHTS", tmp_path / "missing.pt")
+    monkeypatch.setattr(layout, "DEFAULT_WEIGHTS", tmp_path / "missing.pt")
     with pytest.raises(DgclocError, match="no default DGC-GNN weights"):
         matchers.create("dgcgnn")
 

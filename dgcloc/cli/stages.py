@@ -153,7 +153,7 @@ def pairs(
     """Pairs: covisibility between db images, or VLAD retrieval for --queries."""
     from .. import pairs as pairs_stage
     from ..io.text import read_query_list
-    from ..report import plural
+    from ..log import plural
 
     check_count("--topk", topk)
     map_file = in_workdir(map_path, workdir, layout.MAP, "--map")
@@ -416,11 +416,18 @@ def localize(
         feature_path = in_workdir(features, workdir, layout.FEATURES, "--features")
         rule = localize_stage.recorded_rule(read_h5_file(matches, "match"),
                                             features_provenance(feature_path))
-        localize_stage.main(
+        out = localize_stage.main(
             feature_path, in_workdir(map_path, workdir, layout.MAP, "--map"), matches,
             output_path or layout.poses_for_matches(matches, workdir), queries, pnp,
             _with_thresholds(rule, verify, min_inliers, min_coverage, max_rival_ratio), gt,
-            units, console=console)
+            console=console)
+        if out.evaluation is not None:
+            from ..report import print_report, write_report
+
+            paths = write_report(out.evaluation, layout.report_dir_for(out.poses),
+                                 title="dgcloc localize", units=units)
+            print_report(out.evaluation, title="dgcloc localize", units=units, console=console)
+            console.print(f"report: {paths['md']}")
         return
     if output_path is not None:
         raise DgclocError("--output is for stage mode (--matches); a whole run writes into "
@@ -429,7 +436,7 @@ def localize(
         raise DgclocError("a whole run needs --images and --sfm (or give --matches)")
     run_options = options()
     from ..pipeline import RunConfig, run
-    from ..report import localized
+    from ..pnp import localized
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
               RunConfig(matcher=matcher, topk=topk or 10, pnp=pnp, units=units,
@@ -480,8 +487,7 @@ def _localize_dataset(dataset, scene, root, route, workdir, matcher, options, to
     on learned keypoints get their own default output folder (``<scene>-<detector>``)."""
     from ..datasets import BENCHMARK_PROTOCOLS, DATASETS, prepare_scene
     from ..pipeline import run_benchmark_scene
-    from ..pnp import configure
-    from ..report import localized
+    from ..pnp import configure, localized
     from .data import explain_missing_data
 
     if scene is None:

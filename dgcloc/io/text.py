@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
-from ..log import logger
+from ..log import logger, plural
 from .atomic import write_text_atomic
 
 _WINDOWS_DRIVE = re.compile(r"[A-Za-z]:")
@@ -85,10 +85,6 @@ def _integer(token: str, what: str, number: int, path: Path) -> int:
             from None
 
 
-def _plural(count: int, word: str, plural: str | None = None) -> str:
-    return f"{count} {word if count == 1 else plural or word + 's'}"
-
-
 def _lines(path: Path) -> Iterator[tuple[int, list[str]]]:
     """Non-empty, non-comment lines split on whitespace, with 1-based line numbers.
 
@@ -125,7 +121,7 @@ def read_image_list(path: Path) -> list[str]:
         repeated += name in names
         names[name] = None
     if repeated:
-        logger.warning(f"{path}: ignored {_plural(repeated, 'repeated image name')}")
+        logger.warning(f"{path}: ignored {plural(repeated, 'repeated image name')}")
     if not names:
         raise DgclocError("no image names listed", path)
     return list(names)
@@ -144,7 +140,7 @@ def read_pairs(path: Path) -> dict[str, list[str]]:
         if len(tokens) != 2:
             raise DgclocError(
                 f"line {number}: expected 'query_name db_name', "
-                f"got {_plural(len(tokens), 'field')}", path
+                f"got {plural(len(tokens), 'field')}", path
             )
         query, db = (_name(t, number, path) for t in tokens)
         if (query, db) in seen:
@@ -155,10 +151,10 @@ def read_pairs(path: Path) -> dict[str, list[str]]:
         retrieval.setdefault(query, []).append(db)
     if duplicates:
         logger.warning(
-            f"{path}: ignored {_plural(duplicates, 'repeated pair')} (kept the first of each)"
+            f"{path}: ignored {plural(duplicates, 'repeated pair')} (kept the first of each)"
         )
     if self_pairs:
-        logger.warning(f"{path}: {_plural(self_pairs, 'self-pair')} (an image paired with itself)")
+        logger.warning(f"{path}: {plural(self_pairs, 'self-pair')} (an image paired with itself)")
     return retrieval
 
 
@@ -192,7 +188,7 @@ def read_query_list(path: Path) -> dict[str, Camera]:
         if len(tokens) < 5:
             raise DgclocError(
                 f"line {number}: expected 'name MODEL width height params...', "
-                f"got {_plural(len(tokens), 'field')}", path
+                f"got {plural(len(tokens), 'field')}", path
             )
         name, model, width, height, *params = tokens
         name = _name(name, number, path)
@@ -229,7 +225,7 @@ def read_poses(path: Path) -> dict[str, Rigid3d]:
         if len(tokens) != 8:
             raise DgclocError(
                 f"line {number}: expected 'name qw qx qy qz tx ty tz', "
-                f"got {_plural(len(tokens), 'field')}", path
+                f"got {plural(len(tokens), 'field')}", path
             )
         name = _name(tokens[0], number, path)
         if name in listed_on:

@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import DgclocError
+from ..layout import default_weights
 from ..model.config import MATCH_THRESHOLD
 from ..options import COUNT, NON_NEGATIVE_INT, UNIT_INTERVAL, bounded, check_fields
 from ..provenance import file_digest
@@ -55,9 +56,7 @@ class DGCGNNMatcherConfig:
     @property
     def weights_path(self) -> Path:
         """The weights file the matcher loads (the shipped one when none is given)."""
-        from .. import DEFAULT_WEIGHTS
-
-        return self.weights if self.weights is not None else DEFAULT_WEIGHTS
+        return self.weights if self.weights is not None else default_weights()
 
 
 def colors_to_unit(rgb: np.ndarray) -> np.ndarray:
@@ -82,14 +81,13 @@ class DGCGNNMatcher:
 
     def __init__(self, weights: str | Path | None = None, merge: str = "after",
                  threshold: float = MATCH_THRESHOLD, bf16: bool = False, **options):
-        from .. import load_matcher
-        from ..model import read_adaptation, weights_detector
+        from ..model import load_matcher, read_adaptation, weights_detector
 
         self.conf = DGCGNNMatcherConfig(
             weights=Path(weights) if weights is not None else None, merge=merge,
             threshold=threshold, bf16=bf16, **options,
         )
-        self.model = load_matcher(self.conf.weights)
+        self.model = load_matcher(self.conf.weights_path)
         self.adaptation = read_adaptation(self.conf.weights_path)
         # the keypoints the weights were trained on (``sift+xfeat``…; None: not known)
         self.trained_detector = weights_detector(self.conf.weights_path)

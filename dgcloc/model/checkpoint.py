@@ -18,6 +18,7 @@ from torch import Tensor
 from ..errors import DgclocError
 from ..io.atomic import atomic_path
 from ..io.safe_load import first_line, load_torch_file
+from ..layout import DEFAULT_WEIGHTS
 from .config import DGCGNNConfig
 from .dgcgnn import DGCGNN
 
@@ -187,8 +188,6 @@ def weights_detector(path: str | Path) -> str | None:
     """The keypoints weights were trained on, where known: the shipped ones and their
     adaptations are SIFT's (docs/model_card.md); trained files record theirs
     (:func:`read_detector`); older and the authors' files do not say."""
-    from .. import DEFAULT_WEIGHTS
-
     if Path(path).resolve() == DEFAULT_WEIGHTS.resolve():
         return "sift"
     marks = _marks(path)

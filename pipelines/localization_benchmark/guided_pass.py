@@ -24,8 +24,8 @@ from dgcloc.io.features import read_features
 from dgcloc.io.matches import read_all_matches
 from dgcloc.layout import shared_folder
 from dgcloc.localize import localize_query
-from dgcloc.match import load_inputs
 from dgcloc.pnp import confs
+from dgcloc.scene_map import load_inputs
 from dgcloc.verification import VerifyConfig
 
 SCENES = {s.name: s for s in BENCHMARK_SCENES}
