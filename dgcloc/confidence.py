@@ -80,7 +80,7 @@ def reliability(confidence: np.ndarray, right: np.ndarray,
 
 
 # Fitted on the validation poses of every matcher and both solvers (tune_verification.py).
-MODEL = ConfidenceModel(weights=(0.0, 0.0, 0.0, 0.0, 0.0), bias=0.0)
+MODEL = ConfidenceModel(weights=(1.6592, 0.6616, 0.4775, -0.8257, 0.1090), bias=-5.5217)
 
 
 def pose_confidence(verification: Verification | None) -> float | None:

@@ -81,23 +81,25 @@ class VerifyConfig:
 FLOOR = VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.8)
 
 
-# Per matcher: the grid rule with the most recall and no wrong pose accepted on the validation
-# scenes (pipelines/localization_benchmark/tune_verification.py). With the LO-RANSAC refinement
-# of docs/localization_benchmark.md, DGC-GNN's wrong poses there all have < 60 inliers, so the
-# coverage and rival tests add nothing; SIFT accepted no wrong pose there at all, so its rule is
-# the grid's loosest: PnP's own four inliers. Weights adapted to the map (dgcloc adapt) give
-# their wrong poses more inliers (up to 65 on the validation scenes), so inlier counts do not
-# separate them; a rival pose with more than 0.4 of the inliers does (every wrong one there
-# has a rival ratio of 0.48 or more; docs/model_card.md "Scene adaptation"). On XFeat keypoints
-# (docs/localization_benchmark.md, "Learned keypoints"): DGC-GNN's wrong poses have up to ~100
-# inliers but rivals of more than 0.3 of them; XFeat-NN's one wrong pose a rival above 0.6;
-# LighterGlue keeps the strict class default, which the grid ties with.
+# Per matcher, chosen on the localization benchmark's six validation scenes (107 queries, both
+# solvers; pipelines/localization_benchmark/tune_verification.py, docs/localization_benchmark.md
+# "Verification with a margin"): the grid rule with the most recall at (1 %, 2°) that accepts
+# no wrong pose and stays clean with every threshold 20 % looser, the margin growing to 50 %
+# where leave-one-scene-out still found a false accept. DGC-GNN's wrong poses reach 92
+# inliers with rivals of 0.35 of them, so its rule demands 200; SIFT's two wrong poses (on the
+# dense captures) have fewer than 25 inliers; LighterGlue's (1,024 keypoints against 3 images)
+# and XFeat-NN's are near misses on the dense captures (3.5-7 % of the depth, 1-4.5°) with up
+# to 390 inliers and weak rivals, which only a rival ratio of 0.2 (and, for XFeat-NN, 300
+# inliers and coverage 0.4) refuses. Not re-tuned on the new scenes, raised to the floor:
+# weights adapted to the map (their wrong poses had rival ratios of 0.48 or more;
+# docs/model_card.md "Scene adaptation") and DGC-GNN on XFeat keypoints (rivals above 0.3).
 DEFAULTS: dict[str, VerifyConfig] = {
-    "dgcgnn": VerifyConfig(min_inliers=60, min_coverage=0.0, max_rival_ratio=1.0),
-    "sift-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=1.0),
-    "dgcgnn+adapt": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=0.4),
-    "dgcgnn@xfeat": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=0.3),
-    "xfeat-nn": VerifyConfig(min_inliers=4, min_coverage=0.0, max_rival_ratio=0.6),
+    "dgcgnn": VerifyConfig(min_inliers=200, min_coverage=0.3, max_rival_ratio=0.4),
+    "sift-nn": VerifyConfig(min_inliers=25, min_coverage=0.15, max_rival_ratio=0.4),
+    "lighterglue": VerifyConfig(min_inliers=50, min_coverage=0.2, max_rival_ratio=0.2),
+    "xfeat-nn": VerifyConfig(min_inliers=300, min_coverage=0.4, max_rival_ratio=0.2),
+    "dgcgnn+adapt": VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.4),
+    "dgcgnn@xfeat": VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.3),
 }
 
 

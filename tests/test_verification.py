@@ -138,7 +138,7 @@ def test_the_rule_follows_the_keypoints_a_descriptor_free_matcher_ran_on():
     assert default_for("dgcgnn@xfeat") == default_for("dgcgnn", detector="xfeat") == on_xfeat
     assert default_for("dgcgnn", detector="sift") == DEFAULTS["dgcgnn"]
     assert default_for("xfeat-nn", detector="xfeat") == DEFAULTS["xfeat-nn"]
-    assert default_for("lighterglue", detector="xfeat") == VerifyConfig()  # not tuned: strict
+    assert default_for("lighterglue", detector="xfeat") == DEFAULTS["lighterglue"]
     assert default_for("lighterglue+dc95") == default_for("lighterglue")
     assert default_for("dgcgnn@xfeat+adapt5min") == DEFAULTS["dgcgnn+adapt"]
     assert default_for("dgcgnn", detector="disk") == VerifyConfig()  # never tuned

@@ -33,7 +33,7 @@ Detector = Annotated[str, typer.Option(
 
 
 MaxQueryKeypoints = Annotated[int | None, typer.Option(
-    help="LighterGlue: match the query's strongest N keypoints (default: 512).")]
+    help="LighterGlue: match the query's strongest N keypoints (default: 1024).")]
 MaxDbImages = Annotated[int | None, typer.Option(
     help="LighterGlue: match the first N retrieved db images (default: 3; --topk for all).")]
 

@@ -72,11 +72,12 @@ class LighterGlueConfig:
     depth_confidence: float = bounded(0.9, Bounds(low=-1, high=1), "--depth-confidence")
     # Its attention costs 40-70 ms per image pair on two CPU cores, growing with the square
     # of the keypoints: LighterGlue matches the query's strongest keypoints against the first
-    # retrieved db images only. 512 and 3 on the validation scenes: as many queries within
-    # (1 %, 2°) as all 1,024 keypoints against every image (35 / 34 of 44 against 34 / 34,
-    # OpenCV / pycolmap), no wrong pose accepted, 3x less matching time, and faster per query
-    # than SIFT-NN (docs/localization_benchmark.md, "LighterGlue at SIFT-NN's speed").
-    max_query_keypoints: int = bounded(512, COUNT, "--max-query-keypoints")
+    # retrieved db images only. All 1,024 against 3 on the six validation scenes (107 queries),
+    # each setting with its own verification rule: 68 % verified within (1 %, 2°), no wrong
+    # pose accepted in the leave-one-scene-out check, against 29 % for 512 against 3, whose
+    # fewer matches the rule refuses, and 54 % for every keypoint against all 10 images
+    # (docs/localization_benchmark.md, "Verification with a margin").
+    max_query_keypoints: int = bounded(1024, COUNT, "--max-query-keypoints")
     max_db_images: int = bounded(3, COUNT, "--max-db-images")
 
     def __post_init__(self) -> None:
@@ -90,7 +91,7 @@ class LighterGlueMatcher:
     detector = "xfeat"
 
     def __init__(self, min_confidence: float = 0.1, depth_confidence: float = 0.9,
-                 max_query_keypoints: int = 512, max_db_images: int = 3):
+                 max_query_keypoints: int = 1024, max_db_images: int = 3):
         from ..learned import lighterglue_model
         from .lightglue_one_to_many import OneToManyLightGlue
 
