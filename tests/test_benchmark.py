@@ -181,8 +181,8 @@ def test_lighterglue_settings_script_variants_and_untimed_copies(tmp_path):
     spec.loader.exec_module(script)
     for options in script.VARIANTS.values():
         LighterGlueConfig(**options)
-    assert set(script.EVALUATION_VARIANTS) <= set(script.VARIANTS)
-    assert "lighterglue+i5" not in script.labels("evaluation")
+    assert script.labels("evaluation") == list(script.BASELINES)  # the defaults, reported
+    assert "lighterglue+i5" in script.labels("validation")
     for fold in (0, 1):
         run = tmp_path / "src" / "runs" / "et" / f"fold{fold}"
         (run / "model-xfeat").mkdir(parents=True)

@@ -5,11 +5,13 @@
     python pipelines/localization_benchmark/lighterglue_settings.py retime \
         outputs/lighterglue-val outputs/lighterglue-val-idle --split validation
 
-``run``: the benchmark with SIFT-NN, XFeat-NN, LighterGlue at its defaults and the variants
-below (the query's strongest N keypoints ``q``, the first N retrieved db images ``i``; ``full``
-is every keypoint against every image). The defaults were chosen on the validation split
-(docs/localization_benchmark.md, "LighterGlue at SIFT-NN's speed"); the evaluation split is
-run for the report only.
+``run``: the benchmark with SIFT-NN, DGC-GNN, XFeat-NN, LighterGlue at its defaults (all
+1,024 query keypoints against the first 3 retrieved images) and the variants below (the
+query's strongest N keypoints ``q``, the first N retrieved db images ``i``; ``full`` is every
+keypoint against every image; ``q512`` the previous default). The defaults were chosen on the
+validation split, each variant with its own verification rule (docs/localization_benchmark.md,
+"Verification with a margin"); the evaluation split is run with the defaults, for the report
+only. ``--scene`` runs some scenes (the dense captures were run with ``--folds 3``).
 
 ``retime``: the timed stages again (the query's extraction, matching, PnP) on copies of a run's
 folds, with its features, maps and retrieval reused, for a machine with nothing else running.
@@ -26,25 +28,22 @@ from dgcloc.layout import shared_folder
 
 VARIANTS = {
     "lighterglue+full": {"max_query_keypoints": 1024, "max_db_images": 10},
-    "lighterglue+i3": {"max_query_keypoints": 1024, "max_db_images": 3},
     "lighterglue+i5": {"max_query_keypoints": 1024, "max_db_images": 5},
-    "lighterglue+q512": {"max_query_keypoints": 512, "max_db_images": 10},
-    "lighterglue+q384": {"max_query_keypoints": 384, "max_db_images": 10},
+    "lighterglue+q512": {"max_query_keypoints": 512, "max_db_images": 3},
     "lighterglue+q512i5": {"max_query_keypoints": 512, "max_db_images": 5},
 }
-BASELINES = ("sift-nn", "xfeat-nn", "lighterglue")
-# Reported on the evaluation split: the defaults, the previous ones, and the validation tie.
-EVALUATION_VARIANTS = ("lighterglue+full", "lighterglue+i3")
+BASELINES = ("sift-nn", "dgcgnn", "xfeat-nn", "lighterglue")
 
 
 def labels(split: str) -> list[str]:
-    return [*BASELINES, *(EVALUATION_VARIANTS if split == "evaluation" else VARIANTS)]
+    return [*BASELINES, *(VARIANTS if split == "validation" else ())]
 
 
-def run(split: str, output: Path, folds: int, scene_cache: Path | None) -> Path:
-    return benchmark.main(shared_folder(), output, split=split, matcher_names=labels(split),
-                          matcher_options=VARIANTS, folds=folds, progress=False,
-                          scene_cache=scene_cache)
+def run(split: str, output: Path, folds: int, scene_cache: Path | None,
+        scenes: tuple[str, ...] = ()) -> Path:
+    return benchmark.main(shared_folder(), output, scene_names=scenes, split=split,
+                          matcher_names=labels(split), matcher_options=VARIANTS, folds=folds,
+                          progress=False, scene_cache=scene_cache)
 
 
 def copy_untimed(source: Path, target: Path, folds: int) -> None:
@@ -64,9 +63,9 @@ def copy_untimed(source: Path, target: Path, folds: int) -> None:
 
 
 def retime(source: Path, target: Path, split: str, folds: int,
-           scene_cache: Path | None) -> Path:
+           scene_cache: Path | None, scenes: tuple[str, ...] = ()) -> Path:
     copy_untimed(source, target, folds)
-    return run(split, target, folds, scene_cache or source / "scenes")
+    return run(split, target, folds, scene_cache or source / "scenes", scenes)
 
 
 if __name__ == "__main__":
@@ -82,8 +81,10 @@ if __name__ == "__main__":
         p.add_argument("--folds", type=int, default=benchmark.QUERY_EVERY)
         p.add_argument("--scene-cache", type=Path, default=None,
                        help="prepared scenes to share (default: OUTPUT/scenes)")
+        p.add_argument("--scene", action="append", default=[], help="only these scenes")
     args = parser.parse_args()
     if args.command == "run":
-        run(args.split, args.output, args.folds, args.scene_cache)
+        run(args.split, args.output, args.folds, args.scene_cache, tuple(args.scene))
     else:
-        retime(args.source, args.target, args.split, args.folds, args.scene_cache)
+        retime(args.source, args.target, args.split, args.folds, args.scene_cache,
+               tuple(args.scene))
