@@ -5,9 +5,10 @@
    then localized against a map built without it (its observations removed, points left with
    fewer than two observations dropped). Wide baselines: the shipped DGC-GNN fails here.
 2. **A capture where DGC-GNN localizes**, when the ``shared/`` data folder is there: the
-   benchmark's ``kermit`` scene (11 photos of a plush toy, GPL), fold 0, built and scored
-   exactly as ``dgcloc benchmark localization`` does (docs/localization_benchmark.md). It is a
-   *validation* scene of that benchmark, where the verification rule was tuned, and it says so.
+   benchmark's ``viking`` scene (49 photos of a painted figurine, a dense ring of views,
+   Apache-2.0), fold 0, built and scored exactly as ``dgcloc benchmark localization`` does
+   (docs/localization_benchmark.md). It is a *validation* scene of that benchmark, where the
+   verification rules were tuned, and it says so.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from . import layout, matchers, scene_map
 from . import match as match_stage
 from . import pairs as pairs_stage
 from .benchmark_records import summarize
-from .benchmark_scenes import select_scenes
+from .benchmark_scenes import SCENES, select_scenes
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import camera_center
 from .io.atomic import atomic_path, write_text_atomic
@@ -44,7 +45,7 @@ from .verification import default_for
 
 DEMO_IMAGES = Path(__file__).parent / "data" / "sacre_coeur"
 UNITS = "SfM units"
-CAPTURE_SCENE = "kermit"  # a benchmark scene where the shipped DGC-GNN localizes
+CAPTURE_SCENE = "viking"  # a benchmark scene where the shipped DGC-GNN localizes
 CAPTURE_FOLD = 0
 
 
@@ -253,6 +254,6 @@ def capture_case(
             + (f"{100 * s['median_translation_rel']:.2f} % of the scene depth "
                f"({prepared.depth:.3g} units)" if np.isfinite(s["median_translation_rel"])
                else "∞ (half the queries or more not localized)"))
-    console.print("  The whole benchmark (10 scenes, both solvers): "
+    console.print(f"  The whole benchmark ({len(SCENES)} scenes, both solvers): "
                   "docs/localization_benchmark.md")
     return summary
