@@ -31,6 +31,7 @@ from dgcloc.io.text import read_pairs, read_poses, read_query_list
 from dgcloc.matchers.sift_nn import SiftNNConfig, match_descriptors
 from dgcloc.pnp import confs
 from dgcloc.scene_map import build_map
+from dgcloc.verification import VerifyConfig
 
 STAIRS = ("data", "real", "7scenes_stairs_kapture")
 CALIB = rgbd.GOMATCH_7SCENES
@@ -233,20 +234,25 @@ def test_depth_route_runs_through_the_generic_pipeline(stairs):
     gt = read_poses(generic.gt)
     assert set(gt) == set(inputs.gt)
 
-    out = pipeline.run(
-        work / "run", inputs.images, generic.sfm, generic.queries, gt=generic.gt,
-        conf=pipeline.RunConfig(units="m", pnp=confs["hloc"]), progress=False,
-        console=Console(quiet=True),
-    )
-    assert [r.name for r in out.results] == list(inputs.queries)
-    errors = {
-        r.name: (float(np.linalg.norm(camera_center(r.cam_from_world) - camera_center(gt[r.name]))),
-                 rotation_angle_deg(r.cam_from_world, gt[r.name]))
-        for r in out.results if r.success
-    }
-    assert out.report.exists()
-    # Heavily compressed 2.5 KB JPEGs: only some seq-04 queries have enough correct matches.
-    assert any(t < 0.5 and r < 10 for t, r in errors.values()), errors
+    def run(verify):
+        out = pipeline.run(
+            work / "run", inputs.images, generic.sfm, generic.queries, gt=generic.gt,
+            conf=pipeline.RunConfig(units="m", pnp=confs["hloc"], verify=verify),
+            progress=False, console=Console(quiet=True),
+        )
+        assert [r.name for r in out.results] == list(inputs.queries)
+        assert out.report.exists()
+        return {r.name: (float(np.linalg.norm(camera_center(r.cam_from_world)
+                                              - camera_center(gt[r.name]))),
+                         rotation_angle_deg(r.cam_from_world, gt[r.name]))
+                for r in out.results if r.success}
+
+    # Heavily compressed 2.5 KB JPEGs: only some seq-04 queries have enough correct matches,
+    # too few for SIFT's default rule; with every pose written, some are right.
+    every = run(VerifyConfig(enabled=False))
+    assert any(t < 0.5 and r < 10 for t, r in every.values()), every
+    verified = run(None)  # the default rule: whatever it accepts is right
+    assert all(t < 0.5 and r < 10 for t, r in verified.values()), verified
 
 
 def test_depth_route_on_xfeat_keypoints_with_lighterglue(tmp_path):
