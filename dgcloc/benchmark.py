@@ -32,8 +32,8 @@ import numpy as np
 from rich.console import Console
 
 from . import features as extract_stage
+from . import layout, matchers, scene_map
 from . import match as match_stage
-from . import matchers, scene_map
 from .adapt import AdaptConfig
 from .benchmark_records import (
     QueryRecord,
@@ -59,7 +59,6 @@ from .provenance import existing_fingerprint, fingerprint
 from .verification import VerifyConfig
 
 QUERY_EVERY = 5  # every 5th registered image is a query; also the number of folds
-TOPK = 10
 
 
 @dataclass
@@ -169,7 +168,7 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     retrieval; SIFT's files keep their names."""
     out = Path(out)
     wanted = sorted(set(prepared.db_names) | set(prepared.queries))
-    topk = min(TOPK, len(prepared.db_names))
+    topk = min(layout.TOPK, len(prepared.db_names))
     stages: dict[str, DetectorInputs] = {}
 
     def inputs(detector: str) -> DetectorInputs:

@@ -62,7 +62,7 @@ def default_matchers() -> list[str]:
 def main(
     workdir: Path = Path("outputs/demo"),
     matchers_to_run: Sequence[str] | None = None,
-    topk: int = 10,
+    topk: int = layout.TOPK,
     progress: bool = True,
     console: Console | None = None,
     matcher_options: Mapping[str, Mapping] | None = None,

@@ -24,6 +24,9 @@ STAGES = "stages.json"  # how pairs-query.txt was made (a text file cannot say i
 MATCHES_GLOB = "matches-*.h5"
 POSES_GLOB = "poses*.txt"
 
+# Database images retrieved per query, as in hloc's NetVLAD/DenseVLAD top-10 pair lists (the
+# covisibility pairs file is named after it: pairs-db-covis10.txt).
+TOPK = 10
 DATA_ENV = "DGCLOC_DATA"
 SHARED_ENV = "DGCLOC_SHARED"
 DATA_DIR = Path("datasets")

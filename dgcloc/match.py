@@ -20,6 +20,7 @@ from .io.features import (
     read_features_many,
 )
 from .io.matches import QueryMatches, write_query_matches
+from .layout import TOPK
 from .log import logger
 from .matchers.base import DatabaseView, Matcher, QueryView, describe_matcher
 from .options import COUNT, check_number
@@ -148,7 +149,7 @@ def main(
     queries: Mapping[str, Camera],
     matches_path: Path,
     matcher: Matcher | str = "sift-nn",
-    topk: int = 10,
+    topk: int = TOPK,
     progress: bool = True,
     pairs_source: str = "the pairs",
 ) -> Path:

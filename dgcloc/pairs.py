@@ -21,6 +21,7 @@ from scipy.cluster.vq import kmeans2
 from .errors import DgclocError
 from .io.features import features_provenance, read_features_many
 from .io.text import write_pairs
+from .layout import TOPK
 from .options import COUNT, check_number
 from .scene_map import SceneMap, load_inputs
 
@@ -142,7 +143,7 @@ def main(
     map_path: Path | SceneMap,
     feature_path: Path | None = None,
     queries: Sequence[str] | None = None,
-    topk: int = 10,
+    topk: int = TOPK,
     given: Mapping[str, Sequence[str]] | None = None,
     progress: bool = False,
 ) -> dict[str, list[str]]:

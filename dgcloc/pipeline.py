@@ -54,7 +54,7 @@ if TYPE_CHECKING:
 class RunConfig:
     matcher: str = "sift-nn"
     matcher_options: dict = field(default_factory=dict)
-    topk: int = bounded(10, COUNT)
+    topk: int = bounded(layout.TOPK, COUNT)
     max_keypoints: int = bounded(1024, COUNT)
     pnp: PnPConfig = field(default_factory=PnPConfig)
     verify: VerifyConfig | None = None  # None: the matcher's rule (verification.DEFAULTS)

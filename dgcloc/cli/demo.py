@@ -18,7 +18,7 @@ def demo(
         typer.Option(help="Matchers to compare (default: sift-nn and, with shipped weights, "
                           "dgcgnn)."),
     ] = None,
-    topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+    topk: Annotated[int, typer.Option(help="Database images per query.")] = layout.TOPK,
     weights: Weights = None,
     shared: Annotated[
         Path | None,

@@ -148,7 +148,7 @@ def pairs(
     queries: Annotated[
         Path | None, typer.Option(help="Query list: retrieve db images for these queries.")
     ] = None,
-    topk: Annotated[int, typer.Option(help="Pairs per image.")] = 10,
+    topk: Annotated[int, typer.Option(help="Pairs per image.")] = layout.TOPK,
 ):
     """Pairs: covisibility between db images, or VLAD retrieval for --queries."""
     from .. import pairs as pairs_stage
@@ -194,7 +194,7 @@ def match(
     matcher: Annotated[str, typer.Option(help="Matcher name (see `dgcloc matchers`).")] = (
         "sift-nn"
     ),
-    topk: Annotated[int, typer.Option(help="Database images per query.")] = 10,
+    topk: Annotated[int, typer.Option(help="Database images per query.")] = layout.TOPK,
     weights: Weights = None,
     merge: Merge = "after",
     match_threshold: MatchThreshold = MATCH_THRESHOLD,
@@ -439,7 +439,7 @@ def localize(
     from ..pnp import localized
 
     out = run(workdir, images, sfm, queries, holdout or [], pairs_path, gt,
-              RunConfig(matcher=matcher, topk=topk or 10, pnp=pnp, units=units,
+              RunConfig(matcher=matcher, topk=topk or layout.TOPK, pnp=pnp, units=units,
                         matcher_options=run_options, verify=verify_conf(),
                         adapt_minutes=adapt_minutes, detector=detector),
               console=console)

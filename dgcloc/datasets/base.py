@@ -15,6 +15,7 @@ from typing import Literal
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
 from ..io.colmap import read_model
+from ..layout import TOPK
 from ..scene_map import SceneMap, map_of_model
 
 Route = Literal["sfm", "depth"]
@@ -33,7 +34,7 @@ class Protocol:
     name: str
     retrieval: str
     gt: str
-    topk: int = 10
+    topk: int = TOPK
     merge: str = "after"  # merge after match: each retrieved db image matched separately
     pnp: str = "hloc"  # preset in dgcloc.localize.confs
     thresholds: tuple[tuple[float, float], ...] = HLOC_THRESHOLDS
