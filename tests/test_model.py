@@ -15,7 +15,6 @@ from dgcloc.model.intermediates import record_intermediates
 from dgcloc.model.losses import (
     assignment_mask,
     classifier_loss,
-    matcher_loss,
     ot_loss,
 )
 from dgcloc.model.matching import mutual_candidates
@@ -411,7 +410,10 @@ def test_gradients_reach_every_stage() -> None:
     model = DGCGNN().train()
     inputs, gt = _toy_problem()
     out = model(*inputs)
-    matcher_loss(out, gt, _labels(out["candidates"], gt)).backward()
+    mask = assignment_mask(gt, *(s - 1 for s in out["log_scores"].shape))
+    loss = ot_loss(out["log_scores"], mask) + classifier_loss(out["cls_logits"],
+                                                              _labels(out["candidates"], gt))
+    loss.backward()
     for name in (
         "pos_encoder.input.weight",
         "color_encoder.blocks.3.conv2.weight",

@@ -99,13 +99,6 @@ def full_sizes(model: ModelArrays, image_dir: Path,
     return sizes
 
 
-def rescale_model(model_dir: Path, image_dir: Path, out_dir: Path,
-                  size: tuple[int, int] | None = None) -> Path:
-    """Write ``model_dir`` rescaled to the full-size images (hloc's ``scale_sfm_images``)."""
-    model = ModelArrays.read(model_dir, require_points=True)
-    return model.rescaled(full_sizes(model, image_dir, size)).write(out_dir)
-
-
 def query_cameras(model: ModelArrays, names: Iterable[str], image_dir: Path,
                   size: tuple[int, int] | None = None) -> dict[str, Camera]:
     """Cameras of ``names`` in ``model`` rescaled to their images' full size."""

@@ -60,9 +60,3 @@ def classifier_loss(logits: Tensor, labels: Tensor) -> Tensor:
     weight = torch.where(labels > 0, (labels.numel() - positives) / positives, 1.0)
     return F.binary_cross_entropy_with_logits(logits, labels, weight=weight)
 
-
-def matcher_loss(output: dict[str, Tensor], gt_pairs: Tensor, cls_labels: Tensor) -> Tensor:
-    """L_ot + L_or for one sample's forward output (no weighting factor, as in the reference)."""
-    num3d, num2d = (s - 1 for s in output["log_scores"].shape)
-    mask = assignment_mask(gt_pairs, num3d, num2d)
-    return ot_loss(output["log_scores"], mask) + classifier_loss(output["cls_logits"], cls_labels)
