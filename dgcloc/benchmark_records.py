@@ -18,6 +18,7 @@ import numpy as np
 from .benchmark_scenes import SCENES
 from .errors import DgclocError
 from .io.atomic import write_text_atomic
+from .io.plain_json import json_default
 from .verification import Verification, VerifyConfig
 
 THRESHOLDS = ((0.01, 2.0), (0.05, 10.0))  # (fraction of the scene depth, degrees)
@@ -107,7 +108,7 @@ def summarize(run: RunRecord, verify: VerifyConfig) -> dict:
 
 def save_records(path: Path, records: Iterable[RunRecord]) -> None:
     write_text_atomic(path, json.dumps([asdict(r) for r in records], indent=1,
-                                       default=_json_default))
+                                       default=json_default))
 
 
 def load_records(path: Path) -> list[RunRecord]:
@@ -118,6 +119,3 @@ def load_records(path: Path) -> list[RunRecord]:
     except (OSError, ValueError, TypeError, KeyError) as err:
         raise DgclocError(f"not a benchmark records file ({err})", path) from None
 
-
-def _json_default(value):
-    return None if isinstance(value, float) and not np.isfinite(value) else str(value)

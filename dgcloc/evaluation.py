@@ -23,6 +23,7 @@ import numpy as np
 
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Rigid3d, camera_center, rotation_angle_deg
+from dgcloc.io.plain_json import finite_or_none
 from dgcloc.log import logger, plural
 
 FORMAT = "dgcloc.evaluation/1"
@@ -92,9 +93,9 @@ class QueryError:
         return {
             "name": self.name,
             "localized": self.localized,
-            "rotation_deg": _finite_or_none(self.rotation_deg),
-            "center_error": _finite_or_none(self.center_error),
-            "translation_error": _finite_or_none(self.translation_error),
+            "rotation_deg": finite_or_none(self.rotation_deg),
+            "center_error": finite_or_none(self.center_error),
+            "translation_error": finite_or_none(self.translation_error),
         }
 
     @classmethod
@@ -162,11 +163,11 @@ class ProtocolSummary:
     def to_dict(self) -> dict[str, object]:
         return {
             "name": self.name,
-            "median_translation": _finite_or_none(self.median_translation),
-            "median_rotation_deg": _finite_or_none(self.median_rotation_deg),
+            "median_translation": finite_or_none(self.median_translation),
+            "median_rotation_deg": finite_or_none(self.median_rotation_deg),
             "quantiles": list(QUANTILES),
-            "translation_quantiles": [_finite_or_none(x) for x in self.translation_quantiles],
-            "rotation_quantiles": [_finite_or_none(x) for x in self.rotation_quantiles],
+            "translation_quantiles": [finite_or_none(x) for x in self.translation_quantiles],
+            "rotation_quantiles": [finite_or_none(x) for x in self.rotation_quantiles],
             "recall": [
                 {"translation": t.translation, "rotation_deg": t.rotation_deg, "recall": r}
                 for t, r in self.recall.items()
@@ -410,10 +411,6 @@ def matching_precision(n_inliers: Sequence[int], n_matches: Sequence[int]) -> fl
         raise ValueError("inlier counts must lie between 0 and the match count")
     ratio = np.divide(inl, mat, out=np.zeros_like(inl), where=mat > 0)
     return 100.0 * float(np.mean(ratio))
-
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
 
 
 def _float_or(x: object, default: float) -> float:

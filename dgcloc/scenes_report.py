@@ -18,8 +18,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from . import layout
 from .errors import DgclocError
 from .evaluation import Evaluation
@@ -27,6 +25,7 @@ from .geometry import Camera
 from .io.atomic import write_text_atomic
 from .io.features import read_features
 from .io.matches import read_all_matches
+from .io.plain_json import finite_or_none
 from .match import points_by_id
 from .pnp import PnPConfig, estimate_pose
 from .report import JSON_NAME, PNG_NAME, clean_notes, load_report, read_pose_log
@@ -240,8 +239,8 @@ def write_scenes_report(
     target = out_dir / "report.md"
     write_text_atomic(target, "\n".join(md))
     summary = {r.name: {"units": r.units,
-                        "hloc": _finite_or_none(r.evaluation.hloc.median_translation),
-                        "gomatch": _finite_or_none(r.evaluation.gomatch.median_translation)}
+                        "hloc": finite_or_none(r.evaluation.hloc.median_translation),
+                        "gomatch": finite_or_none(r.evaluation.gomatch.median_translation)}
                for r in loaded}
     write_text_atomic(out_dir / "scenes.json", json.dumps(summary, indent=2, allow_nan=False))
     return target
@@ -262,6 +261,3 @@ def read_reference(path: Path) -> dict[str, dict[str, str]]:
                           path)
     return {str(m): {str(k): str(v) for k, v in row.items()} for m, row in rows.items()}
 
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None

@@ -28,6 +28,7 @@ from ..errors import DgclocError
 from ..evaluation import matching_precision, reprojection_auc
 from ..geometry import Rigid3d
 from ..io.atomic import atomic_path, write_text_atomic
+from ..io.plain_json import json_default
 from ..io.safe_load import first_line, load_torch_file
 from ..model import DGCGNN, MATCH_THRESHOLD, DGCGNNConfig, load_matcher, save_matcher
 from ..model.losses import OT_LOSSES, classifier_loss
@@ -492,7 +493,7 @@ class Trainer:
                 writer.writerows(self.history)
         write_text_atomic(self.out / "log.json", json.dumps(
             {"config": asdict(self.cfg), "train": self.history, "val": self.val_history},
-            indent=1, default=_json_default))
+            indent=1, default=json_default))
         plot_curves(self.history, self.val_history, self.out / "curves.png")
 
     def summary(self) -> dict:
@@ -522,12 +523,6 @@ def _unfrozen(model: DGCGNN, frozen: Sequence[str]) -> list[torch.nn.Parameter]:
     if not trainable:
         raise DgclocError("freeze leaves no parameter to train")
     return trainable
-
-
-def _json_default(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return str(obj)
 
 
 def pose_metrics(model: DGCGNN, sample: MatchingSample, item: dict,
