@@ -87,12 +87,13 @@ FLOOR = VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.8)
 # no wrong pose and stays clean with every threshold 20 % looser, the margin growing to 50 %
 # where leave-one-scene-out still found a false accept. DGC-GNN's wrong poses reach 92
 # inliers with rivals of 0.35 of them, so its rule demands 200; SIFT's two wrong poses (on the
-# dense captures) have fewer than 25 inliers; LighterGlue's (1,024 keypoints against 3 images)
-# and XFeat-NN's are near misses on the dense captures (3.5-7 % of the depth, 1-4.5°) with up
-# to 390 inliers and weak rivals, which only a rival ratio of 0.2 (and, for XFeat-NN, 300
-# inliers and coverage 0.4) refuses. Not re-tuned on the new scenes, raised to the floor:
-# weights adapted to the map (their wrong poses had rival ratios of 0.48 or more;
-# docs/model_card.md "Scene adaptation") and DGC-GNN on XFeat keypoints (rivals above 0.3).
+# dense captures) have fewer than 25 inliers; LighterGlue's (every cost setting) and XFeat-NN's
+# are near misses on a dense capture (3.5-7 % of the depth, 1-4.5°) with up to 169 inliers
+# (LighterGlue's default setting; 394 for 1,024 keypoints against 10 images) and weak rivals,
+# which only a rival ratio of 0.2 (and, for XFeat-NN, 300 inliers and coverage 0.4) refuses.
+# Not re-tuned on the new scenes, raised to the floor: weights adapted to the map (their wrong
+# poses had rival ratios of 0.48 or more; docs/model_card.md "Scene adaptation") and DGC-GNN on
+# XFeat keypoints (rivals above 0.3).
 DEFAULTS: dict[str, VerifyConfig] = {
     "dgcgnn": VerifyConfig(min_inliers=200, min_coverage=0.3, max_rival_ratio=0.4),
     "sift-nn": VerifyConfig(min_inliers=25, min_coverage=0.15, max_rival_ratio=0.4),
