@@ -71,6 +71,12 @@ def bench(
     sizes: Annotated[list[int] | None, typer.Option(help="N = M sizes. Repeatable.")] = None,
     runs: Annotated[int, typer.Option(help="Timed runs per setting (median).")] = 20,
     threads: Annotated[int, typer.Option(help="CPU threads.")] = 2,
+    default_allocator: Annotated[
+        bool, typer.Option("--default-allocator", help="Skip the allocator setting "
+                                                       "(docs/performance.md).")] = False,
+    agreement_weights: Annotated[
+        Path | None, typer.Option(help="Also measure the bfloat16 agreement with these "
+                                       "weights.")] = None,
 ):
     """Time each DGC-GNN stage at N = M points, float32 and bfloat16, with peak memory."""
     from ..performance import bench as bench_module
@@ -79,7 +85,8 @@ def bench(
     check_count("--threads", threads)
     for size in sizes or ():
         check_count("--sizes", size)
-    bench_module.main(output, sizes=tuple(sizes or (256, 512, 1024)), runs=runs, threads=threads)
+    bench_module.main(output, sizes=tuple(sizes or (256, 512, 1024)), runs=runs, threads=threads,
+                      tune_allocator=not default_allocator, agreement_weights=agreement_weights)
 
 
 @app.command("localization")

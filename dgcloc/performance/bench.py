@@ -10,7 +10,7 @@ Inputs are the fixture case C (N = M = 1024) when ``../shared`` is present, subs
 smaller sizes, else synthetic bearings; weights are the fixture checkpoint or a seeded random
 init (speed does not depend on the weight values).
 
-    python -m dgcloc.performance.bench --out docs/bench.json
+    dgcloc bench --output docs/bench.json
 """
 
 from __future__ import annotations
@@ -336,24 +336,7 @@ def main(out_json: Path | None = None, **kwargs: Any) -> dict[str, Any]:
     return results
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", type=Path, default=None, help="write results as JSON")
-    parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024])
-    parser.add_argument("--runs", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--default-allocator", action="store_true", help="skip mallopt tuning")
-    parser.add_argument("--agreement-weights", type=Path, help="also measure bf16 agreement here")
-    parser.add_argument("--worker", help=argparse.SUPPRESS)
-    cli = parser.parse_args()
-    if cli.worker:
-        print(json.dumps(_measure(*json.loads(cli.worker))))
-    else:
-        main(
-            cli.out,
-            sizes=tuple(cli.sizes),
-            runs=cli.runs,
-            threads=cli.threads,
-            tune_allocator=not cli.default_allocator,
-            agreement_weights=cli.agreement_weights,
-        )
+if __name__ == "__main__":  # the worker side only; users run `dgcloc bench`
+    parser = argparse.ArgumentParser(description="one configuration of `dgcloc bench`")
+    parser.add_argument("--worker", required=True)
+    print(json.dumps(_measure(*json.loads(parser.parse_args().worker))))
