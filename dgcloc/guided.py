@@ -10,9 +10,10 @@ the matcher missed.
 A pairing by proximity is an inlier of the pose that made it by construction, so a wrong
 first pose also collects pairs: as many as chance puts keypoints near its projections, which
 falls with the search area (the square of the radius). A right pose keeps its pairs as the
-radius shrinks, because real corners project onto detected ones. The pass therefore records,
-for its last radius, the pairs that chance alone would give (the first round's count scaled
-by the area), and confirms the pose only when its inliers are ``min_lift`` times that.
+radius shrinks, because real corners project onto detected ones. The pass therefore counts,
+at its last radius and pose, the pairs that chance alone gives (the keypoints shifted by a few
+radii, where no real pair can be: :func:`chance_pairs`), and confirms the pose only when its
+inliers are ``min_lift`` times that.
 """
 
 from __future__ import annotations
@@ -138,9 +139,7 @@ def guided_pass(name: str, keypoints: np.ndarray, colors: np.ndarray, camera: Ca
     candidates = visible_points(scene_map, db_images)
     xyz, rgb = scene_map.xyz[candidates], scene_map.rgb[candidates]
     pose, pairs = first, []
-    result = estimate_pose(name, np.zeros((0, 2)), np.zeros((0, 3)), camera, pnp)
-    matches = GuidedMatches(np.zeros(0, np.int64), np.zeros(0, np.int64))
-    for radius in conf.radii_px:
+    for radius in conf.radii_px:  # at least one (GuidedConfig checks)
         found = match_near_projections(keypoints, colors, camera, pose, xyz, rgb, radius,
                                        conf.max_color_distance)
         matches = GuidedMatches(found.keypoint_index, candidates[found.point_index])

@@ -107,7 +107,8 @@ def _subset_database(source: Path, target: Path, names: Sequence[str]) -> None:
     """A copy of the COLMAP database ``source`` in which only the images ``names`` keep their
     matches: every pair that involves another image is deleted, so a held-out image adds no
     correspondence. A pair's features and matches do not depend on the other images, so this
-    equals extracting and matching ``names`` alone, without redoing either."""
+    is what extracting and matching ``names`` alone gives, up to the random sampling of the
+    two-view verification, without redoing either."""
     shutil.copyfile(source, target)
     database = pycolmap.Database.open(target)
     try:
