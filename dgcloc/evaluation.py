@@ -58,6 +58,21 @@ DEFAULT_THRESHOLDS: tuple[RecallThreshold, ...] = tuple(
 ThresholdsLike = Iterable[RecallThreshold | tuple[float, float]]
 
 
+def parse_thresholds(texts: Sequence[str]) -> tuple[RecallThreshold, ...]:
+    """Recall thresholds written ``T,R`` (translation in scene units, degrees), as the
+    command line takes them; none given: the defaults."""
+    if not texts:
+        return DEFAULT_THRESHOLDS
+    try:
+        pairs = [tuple(float(v) for v in text.split(",")) for text in texts]
+        if any(len(t) != 2 or not all(0 < v < math.inf for v in t) for t in pairs):
+            raise ValueError
+    except ValueError:
+        raise DgclocError("--threshold must be 'T,R' with positive numbers, like 0.25,2; "
+                          f"got {' '.join(texts)}") from None
+    return as_thresholds(pairs)
+
+
 def as_thresholds(thresholds: ThresholdsLike) -> tuple[RecallThreshold, ...]:
     """Accept ``RecallThreshold`` objects or ``(translation, rotation_deg)`` pairs."""
     out = tuple(

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -390,6 +390,92 @@ def run_benchmark_scene(
     return run_scene(scene, workdir, conf,
                      title=f"{inputs.dataset} {inputs.scene} ({matcher}, {protocol.name})",
                      progress=progress, console=console)
+
+
+def run_dataset(
+    dataset: str | None,
+    scene: str,
+    root: Path | None = None,
+    route: str = "sfm",
+    workdir: Path | None = None,
+    *,
+    matcher: str = "sift-nn",
+    matcher_options: Mapping | None = None,
+    topk: int | None = None,
+    pnp_overrides: Mapping[str, object] | None = None,
+    verify: VerifyConfig | None = None,
+    detector: str | None = None,
+    progress: bool = True,
+    console: Console | None = None,
+) -> list[RunOutputs]:
+    """A benchmark scene of ``dataset`` (the one its name belongs to, when None), or
+    ``scene='all'`` of them, each under :func:`run_benchmark_scene`. Outputs default to
+    ``outputs/<dataset>/<scene>``; a run on learned keypoints to ``<scene>-<detector>``."""
+    from .datasets import BENCHMARK_PROTOCOLS, DATASETS, prepare_scene
+    from .datasets.check import explain_missing_data
+
+    if dataset is None:
+        if scene == "all":
+            raise DgclocError(f"--scene all needs --dataset ({', '.join(DATASETS)})")
+        dataset = layout.dataset_of(scene)
+    if dataset not in DATASETS:
+        raise DgclocError(f"unknown dataset {dataset!r}; datasets: {', '.join(DATASETS)}")
+    info = DATASETS[dataset]
+    scenes = info.evaluated_scenes if scene == "all" else [info.scene(scene)]
+    protocol = BENCHMARK_PROTOCOLS.get((dataset, route))
+    if protocol is None:
+        raise DgclocError(f"{dataset} has no {route!r} route; routes: {', '.join(info.routes)}")
+    configure(protocol.pnp, pnp_overrides)  # refuse bad options before any scene runs
+    root = layout.data_root(dataset, root)
+    console = console or Console()
+    outputs = []
+    for name in scenes:
+        if workdir is None:
+            out = layout.outputs_dir(dataset, name)
+            if detector not in (None, "sift"):
+                out = out.with_name(f"{out.name}-{detector}")
+        else:
+            out = workdir if len(scenes) == 1 else workdir / name
+        with explain_missing_data(dataset, root, name, route, console):
+            inputs = prepare_scene(dataset, name, root, out, route)
+        outputs.append(run_benchmark_scene(
+            inputs, out, matcher=matcher, matcher_options=matcher_options, topk=topk,
+            pnp_overrides=pnp_overrides, verify=verify, detector=detector, progress=progress,
+            console=console))
+    return outputs
+
+
+def localize_matches(
+    matches: Path,
+    features: Path,
+    map_path: Path,
+    output: Path | None = None,
+    queries: Path | None = None,
+    pnp: PnPConfig | None = None,
+    thresholds: Mapping[str, float] | None = None,
+    verify: bool = True,
+    gt: Path | None = None,
+    units: str = "scene units",
+    console: Console | None = None,
+):
+    """Stage mode: PnP on a matches file, verified by the rule of what the file records (its
+    matcher, adapted weights, the features' keypoints) with ``thresholds`` on top; with ground
+    truth, the report beside the poses (its folder in the outputs' ``report``)."""
+    from .io.features import features_provenance
+    from .localize import main as localize_main
+    from .localize import recorded_rule
+    from .provenance import read_h5_file
+
+    rule = recorded_rule(read_h5_file(matches, "match"), features_provenance(features))
+    rule = replace(rule, enabled=verify, **dict(thresholds or {}))
+    out = localize_main(features, map_path, matches,
+                        output or layout.poses_for_matches(matches, Path(matches).parent),
+                        queries, pnp, rule, gt, console=console)
+    report = None
+    if out.evaluation is not None:
+        report = write_report(out.evaluation, layout.report_dir_for(out.poses),
+                              title="dgcloc localize", units=units)
+    return out, report
 
 
 def run_facts(smap: SceneMap, map_path: Path | None, results, conf: RunConfig) -> dict:

@@ -197,6 +197,17 @@ def draw_queries(run: SceneRun, names: Sequence[str], out_dir: Path, images: Pat
     return paths
 
 
+def parse_runs(items: Sequence[str]) -> dict[str, Path]:
+    """``NAME=WORKDIR`` items (``dgcloc report --run``) as {name: workdir}."""
+    runs = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise DgclocError(f"--run takes NAME=WORKDIR, got {item!r}")
+        runs[name] = Path(path)
+    return runs
+
+
 def write_scenes_report(
     runs: Mapping[str, Path],
     out_dir: Path,

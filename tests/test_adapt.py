@@ -72,7 +72,7 @@ def test_budget_resume_and_loading(maupertuis, tmp_path):
     assert matcher.describe()["adapted_to_map"] == model_digest(sfm)
     assert read_adaptation(adapt.AdaptConfig().start_weights()) is None
     assert "adapted_to_map" not in matchers.create("dgcgnn").describe()
-    from dgcloc.cli.stages import _adapted  # the CLI's choice of verification rule
+    from dgcloc.cli.localize import _adapted  # the CLI's choice of verification rule
 
     assert _adapted(tmp_path / "a.pt", None)
     assert not _adapted(adapt.AdaptConfig().start_weights(), None)

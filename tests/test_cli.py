@@ -104,13 +104,31 @@ def test_match_query_missing_from_features(workdir):
 
 def test_matcher_options_belong_to_their_matcher(workdir):
     result = dgcloc("match", "--workdir", workdir, "--max-db-images", 5)
-    assert_clean_error(result, "--max-db-images is a LighterGlue option", "for sift-nn")
+    assert_clean_error(result, "--max-db-images is an option of dgcgnn and lighterglue, "
+                               "not of sift-nn")
     result = dgcloc("match", "--workdir", workdir, "--matcher", "lighterglue",
                     "--max-query-keypoints", 0)
     assert_clean_error(result, "--max-query-keypoints must be an integer ≥ 1")
     result = dgcloc("match", "--workdir", workdir, "--matcher", "lighterglue", "--bf16")
-    assert_clean_error(result, "--bf16 is a DGC-GNN option")
+    assert_clean_error(result, "--bf16 is an option of dgcgnn, not of lighterglue")
+    result = dgcloc("match", "--workdir", workdir, "--matcher-option", "mutual=maybe")
+    assert_clean_error(result, "--matcher-option mutual: 'maybe' is not a bool")
+    result = dgcloc("match", "--workdir", workdir, "--matcher-option", "seed=3")
+    assert_clean_error(result, "KEY one of mutual, ratio_threshold for sift-nn")
     assert not list(workdir.glob("matches-*.h5"))
+
+
+def test_matcher_option_reaches_the_matcher(workdir):
+    """--matcher-option KEY=VALUE is the config field, typed: the matches file records it."""
+    from dgcloc.provenance import read_h5_file
+
+    (workdir / "pairs-query.txt").write_text("a b\na c\n")
+    (workdir / "queries.txt").write_text("a SIMPLE_PINHOLE 120 90 50 60 45\n")
+    result = dgcloc("match", "--workdir", workdir, "--matcher-option", "ratio_threshold=0.7",
+                    "--matcher-option", "mutual=false")
+    assert result.exit_code == 0, result.output
+    described = read_h5_file(workdir / "matches-sift-nn.h5", "match").settings["matcher"]
+    assert described["ratio_threshold"] == 0.7 and described["mutual"] is False
 
 
 @pytest.mark.parametrize(

@@ -1,8 +1,10 @@
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
+import pytest
 
 from dgcloc import matchers
+from dgcloc.errors import DgclocError
 from dgcloc.matchers.base import DatabaseView, Matches2D3D, QueryView, merge_matches
 from dgcloc.matchers.sift_nn import SiftNNConfig, match_descriptors
 
@@ -10,6 +12,33 @@ from dgcloc.matchers.sift_nn import SiftNNConfig, match_descriptors
 def test_registry():
     assert "sift-nn" in matchers.available()
     assert matchers.create("sift-nn", ratio_threshold=0.7).conf.ratio_threshold == 0.7
+
+
+def test_options_are_checked_by_the_matchers_own_config():
+    """Which option belongs to which matcher comes from each matcher's declared config: a
+    matcher registered here takes its own options, and nobody else's, with no other change."""
+
+    @dataclass(frozen=True)
+    class RadiusConfig:
+        radius: float = 4.0
+
+    @matchers.register("radius-test")
+    class RadiusMatcher:
+        config = RadiusConfig
+
+    try:
+        assert matchers.check_options("radius-test", {"radius": 2.0}) == {"radius": 2.0}
+        assert matchers.parse_option("radius-test", "radius=2.5") == ("radius", 2.5)
+        with pytest.raises(DgclocError, match="--merge is an option of dgcgnn, not of "
+                                              "radius-test"):
+            matchers.check_options("radius-test", {"merge": "before"}, {"merge": "--merge"})
+        with pytest.raises(DgclocError, match="radius is an option of radius-test, not of "
+                                              "sift-nn"):
+            matchers.check_options("sift-nn", {"radius": 1.0})
+        with pytest.raises(DgclocError, match="--max-db-images must be"):
+            matchers.check_options("dgcgnn", {"max_db_images": 0})
+    finally:
+        matchers._REGISTRY.pop("radius-test")
 
 
 def test_ratio_and_mutual_check(rng):

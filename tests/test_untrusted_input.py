@@ -1,7 +1,8 @@
 """Bad input through the real command line, as a new user gives it (issue 12).
 
-Every case runs ``dgcloc`` as a subprocess next to a finished run on real photos (Maupertuis,
-one held-out query) and asserts the exit code, one message line without a traceback, and
+Every case runs ``dgcloc`` in-process (``CliRunner``: the same command group, exit codes and
+stderr lines as the console entry point) next to a finished run on real photos (Maupertuis,
+one held-out query), and asserts the exit code, one message line without a traceback, and
 that none of the run's files changed. Stage files from other runs, maps of another scene,
 bad numbers, bad query lists and bad names are all refused before anything is written.
 """
@@ -16,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +26,9 @@ import cv2
 import numpy as np
 import pytest
 from conftest import shared_path
+from typer.testing import CliRunner
 
+from dgcloc.cli import app
 from dgcloc.io.atomic import atomic_path, remove_stale_temporaries
 from dgcloc.io.text import read_poses, write_poses, write_query_list
 from dgcloc.pipeline import holdout_queries
@@ -32,9 +36,23 @@ from dgcloc.pipeline import holdout_queries
 QUERY = "01.jpg"
 
 
-def dgcloc(*args, timeout=300, **kwargs):
-    return subprocess.run([sys.executable, "-m", "dgcloc.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout, **kwargs)
+@dataclass
+class Finished:
+    """What a finished command left: its exit code and its two streams."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def dgcloc(*args) -> Finished:
+    """One command line, in-process; an exception the group let through is a traceback on
+    stderr, as the console would show it. Signals need a real process (Popen, below)."""
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    stderr = result.stderr
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        stderr += "Traceback\n" + "".join(traceback.format_exception(result.exception))
+    return Finished(result.exit_code, result.stdout, stderr)
 
 
 def message_lines(proc) -> list[str]:
@@ -198,8 +216,12 @@ CASES: list[Case] = [
           ("--max-error-px", "nan", "--max-error-px must be > 0, got nan"),
           ("--seed", -1, "--seed must be an integer ≥ 0"),
           ("--solver", "ceres", "--solver must be one of opencv, pycolmap"),
-          ("--merge", "middle", "--merge must be 'after' or 'before'"),
       ]],
+    ("localize --merge middle",
+     lambda r, t: whole(r, "--matcher", "dgcgnn", "--merge", "middle"), 1,
+     ("--merge must be 'after' or 'before'",)),
+    ("localize --merge with sift-nn", lambda r, t: whole(r, "--merge", "before"), 1,
+     ("--merge is an option of dgcgnn, not of sift-nn",)),
     ("localize --match-threshold 1.5",
      lambda r, t: whole(r, "--matcher", "dgcgnn", "--match-threshold", 1.5), 1,
      ("--match-threshold must be in [0, 1], got 1.5",)),
@@ -292,12 +314,12 @@ CASES: list[Case] = [
      ("either --queries or --holdout",)),
     ("--dataset with --images",
      lambda r, t: ["localize", "--dataset", "7scenes", "--scene", "stairs", "--root", t,
-                   "--images", r.images], 1, ("--images cannot be given with it",)),
+                   "--images", r.images], 1, ("--images is not used in a benchmark scene",)),
     ("data check --route foo",
      lambda r, t: ["data", "check", "--dataset", "7scenes", "--root", t, "--route", "foo"], 1,
      ("no 'foo' route",)),
     ("--output in a whole run", lambda r, t: whole(r, "--output", t / "p.txt"), 1,
-     ("--output is for stage mode",)),
+     ("--output is not used in a whole run",)),
     ("map --output without features",
      lambda r, t: ["map", "--sfm", r.model, "--output", t / "map.h5"], 1,
      ("give --features or --workdir",)),

@@ -25,7 +25,7 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from ..errors import DgclocError
-from . import benchmark, data, demo, stages, train, weights
+from . import benchmark, data, demo, localize, stages, train, weights
 
 
 class _WarningHandler(logging.Handler):
@@ -107,7 +107,7 @@ app.command()(stages.extract)
 app.command("map")(stages.map_)
 app.command()(stages.pairs)
 app.command()(stages.match)
-app.command()(stages.localize)
+app.command()(localize.localize)
 app.command()(stages.report)
 app.command()(demo.demo)
 app.command("train-data")(train.train_data)

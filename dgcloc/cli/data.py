@@ -1,11 +1,9 @@
 """``dgcloc data``: what a benchmark dataset download holds, and a 7Scenes SfM model for users
-without Sattler's. :func:`explain_missing_data` shows the same check when a benchmark run
-(``dgcloc localize --scene``) finds its data incomplete."""
+without Sattler's (``datasets.check.explain_missing_data`` shows the same check when a
+benchmark run, ``dgcloc localize --scene``, finds its data incomplete)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -82,26 +80,3 @@ def triangulate(
                                         progress=True)
     console.print((out / sevenscenes.TRIANGULATED_NOTE).read_text().strip(), highlight=False)
     console.print(f"model → {out}")
-
-
-@contextmanager
-def explain_missing_data(dataset: str, root: Path, scene: str, route: str) -> Iterator[None]:
-    """Run a benchmark adapter; when it fails on an incomplete download, print what
-    `dgcloc data check` prints (each file, where it goes, where it comes from) before the
-    error, so the user learns what to fetch instead of one missing path at a time."""
-    from ..datasets.check import check_dataset, format_check, missing
-
-    if not root.is_dir():
-        raise DgclocError(f"dataset root not found: put the {dataset} download here "
-                          f"(docs/datasets.md lists its files), or give --root DIR, or set "
-                          f"${layout.DATA_ENV} to the folder holding {dataset}/", root)
-    try:
-        yield
-    except DgclocError as err:
-        statuses = check_dataset(dataset, root, [scene])
-        absent = missing(statuses, route)
-        if not absent:
-            raise
-        console.print(format_check(statuses), highlight=False, markup=False, soft_wrap=True)
-        raise DgclocError(f"{err}; {len(absent)} file(s) needed by the {route} route are "
-                          f"missing under {root} (listed above)") from None

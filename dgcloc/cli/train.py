@@ -84,24 +84,27 @@ def _recipe_default(name: str) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
+AdaptStart = Annotated[Path | None, typer.Option(
+    help="Weights to start from (default: the shipped ones; an imported or authors' checkpoint "
+         "works too).")]
+AdaptHoldout = Annotated[list[str] | None, typer.Option(
+    help="Images held out of the map (queries): never used. Repeatable.")]
+AdaptWorkdir = Annotated[Path | None, typer.Option(
+    help="Samples and checkpoints (default: <output>_adapt/).")]
+
+
 def adapt(
     images: Annotated[Path, typer.Option(help="The map's image folder.")],
     sfm: Annotated[Path, typer.Option(help="The map's COLMAP model (database images).")],
     output: Annotated[Path, typer.Option(help="Adapted weights to write (.pt), for --weights; "
                                               "a .json/.md record and a .png curve beside.")],
-    weights: Annotated[
-        Path | None, typer.Option(help="Weights to start from (default: the shipped ones; "
-                                       "an imported or authors' checkpoint works too).")
-    ] = None,
+    weights: AdaptStart = None,
     minutes: Annotated[
         float | None, typer.Option(help="Training-time budget (default: "
                                         f"{_recipe_default('minutes')}, unless --steps).")
     ] = None,
     steps: Annotated[int | None, typer.Option(help="Step budget instead of minutes.")] = None,
-    holdout: Annotated[
-        list[str] | None,
-        typer.Option(help="Images held out of the map (queries): never used. Repeatable."),
-    ] = None,
+    holdout: AdaptHoldout = None,
     lr: Annotated[float | None, typer.Option(
         help=f"Adam learning rate (default: {_recipe_default('lr')}).")] = None,
     batch_size: Annotated[int | None, typer.Option(
@@ -120,12 +123,8 @@ def adapt(
         help="Covisible db images each db image is paired with (default: "
              f"{_recipe_default('pairs_per_image')}).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed (same seed, same run).")] = None,
-    threads: Annotated[
-        int | None, typer.Option(help="CPU threads (1: bit-reproducible).")
-    ] = None,
-    workdir: Annotated[
-        Path | None, typer.Option(help="Samples and checkpoints (default: <output>_adapt/).")
-    ] = None,
+    threads: Annotated[int | None, typer.Option(help="CPU threads (1: bit-reproducible).")] = None,
+    workdir: AdaptWorkdir = None,
 ):
     """Fine-tune DGC-GNN on the map's own database images (no query image is used);
     rerunning resumes, a larger budget continues."""

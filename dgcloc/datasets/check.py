@@ -7,10 +7,14 @@ instructions (see docs/datasets.md).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from rich.console import Console
+
+from .. import layout
 from ..errors import DgclocError
 from . import cambridge, sevenscenes
 from .registry import DATASETS
@@ -182,3 +186,26 @@ def format_check(statuses: Sequence[FileStatus]) -> str:
         lines.append("sources of missing files:")
         lines += [f"  [{n}] {src}" for src, n in sources.items() if src in absent]
     return "\n".join(lines)
+
+
+@contextmanager
+def explain_missing_data(dataset: str, root: Path, scene: str, route: str,
+                         console: Console | None = None) -> Iterator[None]:
+    """Run a benchmark adapter; when it fails on an incomplete download, print what
+    `dgcloc data check` prints (each file, where it goes, where it comes from) before the
+    error, so the user learns what to fetch instead of one missing path at a time."""
+    if not root.is_dir():
+        raise DgclocError(f"dataset root not found: put the {dataset} download here "
+                          f"(docs/datasets.md lists its files), or give --root DIR, or set "
+                          f"${layout.DATA_ENV} to the folder holding {dataset}/", root)
+    try:
+        yield
+    except DgclocError as err:
+        statuses = check_dataset(dataset, root, [scene])
+        absent = missing(statuses, route)
+        if not absent:
+            raise
+        (console or Console()).print(format_check(statuses), highlight=False, markup=False,
+                                     soft_wrap=True)
+        raise DgclocError(f"{err}; {len(absent)} file(s) needed by the {route} route are "
+                          f"missing under {root} (listed above)") from None

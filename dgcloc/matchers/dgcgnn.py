@@ -75,9 +75,11 @@ def pool_points(database: Sequence[DatabaseView]) -> DatabaseView:
                         stack["bearings"][first], stack["colors"][first], None)
 
 
+@register("dgcgnn")
 class DGCGNNMatcher:
     name = "dgcgnn"
     needs_descriptors = False
+    config = DGCGNNMatcherConfig
 
     def __init__(self, weights: str | Path | None = None, merge: str = "after",
                  threshold: float = MATCH_THRESHOLD, bf16: bool = False, **options):
@@ -141,8 +143,3 @@ class DGCGNNMatcher:
             per_image.append(Matches2D3D(keep2d[i2d].astype(np.int64), db.point_index[keep][i3d],
                                          out["match_scores"].float().cpu().numpy()))
         return merge_matches(per_image)
-
-
-@register("dgcgnn")
-def _create(**options) -> DGCGNNMatcher:
-    return DGCGNNMatcher(**options)

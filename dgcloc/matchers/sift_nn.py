@@ -52,6 +52,7 @@ class SiftNNMatcher:
     name = "sift-nn"
     needs_descriptors = True
     detector = "sift"  # RootSIFT: other descriptors are refused (match.check_detector)
+    config = SiftNNConfig
 
     def __init__(self, ratio_threshold: float = 0.8, mutual: bool = True):
         self.conf = SiftNNConfig(ratio_threshold, mutual)

@@ -46,6 +46,7 @@ class XFeatNNMatcher:
     name = "xfeat-nn"
     needs_descriptors = True
     detector = "xfeat"
+    config = XFeatNNConfig
 
     def __init__(self, min_similarity: float = 0.82):
         require_xfeat()
@@ -89,6 +90,7 @@ class LighterGlueMatcher:
     name = "lighterglue"
     needs_descriptors = True
     detector = "xfeat"
+    config = LighterGlueConfig
 
     def __init__(self, min_confidence: float = 0.1, depth_confidence: float = 0.9,
                  max_query_keypoints: int = 1024, max_db_images: int = 3):
