@@ -47,7 +47,7 @@ from .errors import DgclocError
 from .evaluation import pose_error
 from .geometry import Camera, Rigid3d, camera_center
 from .io.atomic import write_text_atomic
-from .io.colmap import read_model
+from .io.colmap import holdout_queries, read_model
 from .io.features import features_provenance
 from .io.text import read_pairs, write_pairs, write_poses
 from .localize import localize_all
@@ -120,10 +120,8 @@ def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
                           images)
     reference = _reference(scene, shared, out, progress)
     rec = read_model(reference)
-    registered = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
-    cameras = {im.name: Camera.from_pycolmap(rec.cameras[im.camera_id]) for im in registered}
-    poses = {im.name: Rigid3d.from_pycolmap(im.cam_from_world()) for im in registered}
-    names = [im.name for im in registered]
+    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    cameras, poses = holdout_queries(reference, names, rec)
     query_names = names[fold::QUERY_EVERY]
     if not query_names:
         return None

@@ -31,12 +31,12 @@ from .benchmark_scenes import SCENES, select_scenes
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import camera_center
 from .io.atomic import atomic_path, write_text_atomic
-from .io.colmap import read_model
+from .io.colmap import holdout_queries, read_model
 from .io.features import features_provenance, read_features_many
 from .io.h5 import open_h5
 from .io.matches import write_query_matches
 from .localize import localize_query, write_pose_outputs
-from .pipeline import RunConfig, holdout_queries, run_facts
+from .pipeline import RunConfig, run_facts
 from .pnp import PnPConfig
 from .provenance import Provenance, write_h5
 from .report import comparison_table, print_report, write_report

@@ -23,7 +23,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import pycolmap
 from rich.console import Console
 
 from . import features as extract_stage
@@ -34,7 +33,7 @@ from .errors import DgclocError
 from .evaluation import DEFAULT_THRESHOLDS, check_gt_coverage, evaluate_poses
 from .geometry import Camera, Rigid3d
 from .io.atomic import write_text_atomic
-from .io.colmap import read_model
+from .io.colmap import holdout_queries, read_model
 from .io.features import list_h5_names
 from .io.text import read_pairs, read_poses, read_query_list, write_poses, write_query_list
 from .localize import localize_all, write_pose_outputs
@@ -110,25 +109,6 @@ class _PairsBook:
     def record(self, output: Path, fp: str) -> None:
         self.book[output.name] = {"fingerprint": fp, "sha256": file_digest(output)}
         write_text_atomic(self.path, json.dumps(self.book, indent=2))
-
-
-def holdout_queries(
-    model_dir: Path, names: Sequence[str], model: pycolmap.Reconstruction | None = None
-) -> tuple[dict[str, Camera], dict[str, Rigid3d]]:
-    """Cameras and model poses of images held out of a model, as queries + ground truth.
-
-    ``model`` is the model already read from ``model_dir``, so a run reads it once.
-    """
-    rec = model if model is not None else read_model(model_dir)
-    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
-    cameras, poses = {}, {}
-    for name in names:
-        if name not in by_name:
-            raise DgclocError(f"held-out image {name!r} is not registered in the model", model_dir)
-        im = by_name[name]
-        cameras[name] = Camera.from_pycolmap(rec.cameras[im.camera_id])
-        poses[name] = Rigid3d.from_pycolmap(im.cam_from_world())
-    return cameras, poses
 
 
 def write_holdout_queries(model_dir: Path, names: Sequence[str], folder: Path) -> tuple[Path, Path]:

@@ -114,3 +114,22 @@ def test_the_margin_grows_until_leave_one_scene_out_is_clean(tune):
     (choice,) = tune.tune(runs)
     assert choice.margin == 0.35 and choice.cv_false_accepts == 0
     assert choice.rule.min_inliers == max(tune.MIN_INLIERS)
+
+
+def test_vectorised_acceptance_is_the_benchmarks(tune):
+    """The grid's array form of a rule accepts exactly the poses benchmark_records.accepted
+    does, threshold by threshold, at and around each boundary."""
+    import itertools
+
+    from dgcloc.benchmark_records import accepted
+
+    queries = [pose(f"q{i}", i % 2 == 0, inliers, rival)
+               for i, (inliers, rival) in enumerate(itertools.product(
+                   (11, 12, 13, 49, 50, 51), (0, 5, 10, 20, 40)))]
+    queries.append(QueryRecord("none", False, float("inf"), 180.0, None, 0, 0.1))
+    poses = tune.Poses.of([run("a", queries)])
+    rules = [VerifyConfig(enabled=False), FLOOR,
+             *(FLOOR.at_least(VerifyConfig(min_inliers=n, min_coverage=c, max_rival_ratio=r))
+               for n, c, r in itertools.product((12, 50), (0.0, 0.3, 0.31), (0.2, 0.4, 0.8)))]
+    for rule in rules:
+        assert list(poses.accepted(rule)) == [accepted(q, rule) for q in queries], rule

@@ -30,8 +30,8 @@ from typer.testing import CliRunner
 
 from dgcloc.cli import app
 from dgcloc.io.atomic import atomic_path, remove_stale_temporaries
+from dgcloc.io.colmap import holdout_queries
 from dgcloc.io.text import read_poses, write_poses, write_query_list
-from dgcloc.pipeline import holdout_queries
 
 QUERY = "01.jpg"
 

@@ -3,11 +3,13 @@ truncated, or the model has no points or no registered images."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import pycolmap
 
 from ..errors import DgclocError
+from ..geometry import Camera, Rigid3d
 
 
 def read_model(model_dir: Path) -> pycolmap.Reconstruction:
@@ -27,6 +29,25 @@ def read_model(model_dir: Path) -> pycolmap.Reconstruction:
     if rec.num_reg_images() == 0:
         raise DgclocError("COLMAP model has no registered images", model_dir)
     return rec
+
+
+def holdout_queries(
+    model_dir: Path, names: Sequence[str], model: pycolmap.Reconstruction | None = None
+) -> tuple[dict[str, Camera], dict[str, Rigid3d]]:
+    """Cameras and model poses of images held out of a model, as queries + ground truth.
+
+    ``model`` is the model already read from ``model_dir``, so a run reads it once.
+    """
+    rec = model if model is not None else read_model(model_dir)
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    cameras, poses = {}, {}
+    for name in names:
+        if name not in by_name:
+            raise DgclocError(f"held-out image {name!r} is not registered in the model", model_dir)
+        im = by_name[name]
+        cameras[name] = Camera.from_pycolmap(rec.cameras[im.camera_id])
+        poses[name] = Rigid3d.from_pycolmap(im.cam_from_world())
+    return cameras, poses
 
 
 # The smallest record of each binary model file (COLMAP's layout), e.g. a 3D point with an

@@ -26,8 +26,9 @@ import numpy as np
 
 from dgcloc import benchmark, layout
 from dgcloc.adapt import AdaptConfig
-from dgcloc.benchmark_records import THRESHOLDS, accepted, load_records, merge_folds, within
-from dgcloc.verification import default_for
+from dgcloc.benchmark_records import load_records, merge_folds
+from dgcloc.benchmark_report import pooled
+from dgcloc.verification import VerifyConfig
 
 LATER_LAYERS = ("transport_cost", "pos_encoder", "color_encoder", "global_graph", "init_layers")
 # The issue's first try, written out (AdaptConfig's defaults are the recipe this tuning chose).
@@ -55,16 +56,14 @@ def run(output: Path, recipes: list[str], steps: int, folds: int, threads: int |
 
 
 def _score(runs) -> dict:
-    """Queries within (1 %, 2°), their total, the median error (% of depth) and the wrong poses
-    the matcher's verification rule accepts, pooled over scenes."""
-    strict, loose = THRESHOLDS
-    queries = [q for r in runs for q in r.queries]
-    errors = [q.translation_rel if q.estimated else np.inf for q in queries]
-    rule = default_for(runs[0].matcher)
-    wrong = sum(1 for q in queries if accepted(q, rule) and not within(q, loose))
-    good = sum(1 for q in queries if within(q, strict))
-    return {"good": good, "queries": len(queries), "median": 100 * float(np.median(errors)),
-            "wrong_accepted": wrong}
+    """Queries within (1 %, 2°) and the median error (% of depth) of every pose, and the wrong
+    poses the matcher's verification rule accepts, pooled over scenes (benchmark_report.pooled,
+    the benchmark's own scoring)."""
+    every, verified = pooled(runs, VerifyConfig(enabled=False)), pooled(runs, None)
+    n = every["queries"]
+    return {"good": round(every["recall@0.01,2"] * n), "queries": n,
+            "median": 100 * every["median_translation_rel"],
+            "wrong_accepted": verified["wrong_accepted"]}
 
 
 def table(output: Path) -> str:

@@ -40,7 +40,13 @@ from pathlib import Path
 import numpy as np
 
 from dgcloc import confidence
-from dgcloc.benchmark_records import PRECISION_THRESHOLD, RunRecord, load_records, merge_folds
+from dgcloc.benchmark_records import (
+    PRECISION_THRESHOLD,
+    RunRecord,
+    load_records,
+    merge_folds,
+    within,
+)
 from dgcloc.benchmark_scenes import SCENES
 from dgcloc.io.atomic import write_text_atomic
 from dgcloc.verification import ADAPTED, FLOOR, Verification, VerifyConfig, rule_family
@@ -102,13 +108,15 @@ class Poses:
             coverage=column(lambda v: v.coverage),
             support=column(lambda v: v.support_images),
             rival_ratio=column(lambda v: v.rival_ratio),
-            right=np.array([_within(q, PRECISION_THRESHOLD) for _, _, q in rows], bool),
-            recalled=np.array([_within(q, RECALL) for _, _, q in rows], bool),
+            right=np.array([within(q, PRECISION_THRESHOLD) for _, _, q in rows], bool),
+            recalled=np.array([within(q, RECALL) for _, _, q in rows], bool),
             seconds=np.array([q.time_s + (q.extract_s or 0.0) for _, _, q in rows], float),
             verifications=vs,
         )
 
     def accepted(self, rule: VerifyConfig) -> np.ndarray:
+        """``benchmark_records.accepted`` of every query at once (the grid scores thousands of
+        rules; the tests hold the two equal)."""
         if not rule.enabled:
             return self.estimated.copy()
         return (self.estimated & (self.inliers >= rule.min_inliers)
@@ -128,10 +136,6 @@ class Poses:
         values = [hits[where & (self.solver == s)].mean()
                   for s in np.unique(self.solver[where])]
         return float(np.mean(values)) if values else 0.0
-
-
-def _within(query, threshold) -> bool:
-    return query.translation_rel < threshold[0] and query.rotation_deg < threshold[1]
 
 
 def strictness(rule: VerifyConfig) -> tuple:
