@@ -173,7 +173,8 @@ def main(
 
     from .model import save_matcher
     from .training.cache_format import SampleCache
-    from .training.trainer import TrainConfig, Trainer
+    from .training.config import TrainConfig
+    from .training.trainer import Trainer
 
     console = console or Console()
     output = Path(output)
@@ -227,7 +228,7 @@ def main(
 def _check_not_past(last: Path, trainer, conf: AdaptConfig) -> None:
     """Resume ``trainer`` from ``last``, refusing a run that already went past this budget
     (its weights would be labelled with less training than they had)."""
-    from .training.trainer import load_checkpoint
+    from .training.checkpoints import load_checkpoint
 
     asked = load_checkpoint(last)["config"]
     trainer.resume(last)

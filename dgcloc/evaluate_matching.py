@@ -24,7 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .evaluation import matching_precision, quantile_linear, reprojection_auc
+from .evaluation import (
+    gt_reprojection_error,
+    matching_precision,
+    quantile_linear,
+    reprojection_auc,
+)
 from .geometry import rotation_angle_deg
 from .io.atomic import atomic_path, write_text_atomic
 from .model.config import MATCH_THRESHOLD
@@ -133,13 +138,10 @@ def evaluate(
             gt = first.query_cam_from_world
             rot.append(rotation_angle_deg(res.cam_from_world, gt))
             trans.append(float(np.linalg.norm(res.cam_from_world.translation - gt.translation)))
-            gt_kp = np.concatenate([s.keypoints2d[s.gt_pairs[:, 1]] for s in group])
-            gt_xyz = np.concatenate([s.xyz3d[s.gt_pairs[:, 0]] for s in group])
-            if len(gt_kp):
-                cam = res.cam_from_world.transform(gt_xyz)
-                if np.all(cam[:, 2] > 0):
-                    proj = first.query_camera.project(cam)
-                    err = float(np.linalg.norm(proj - gt_kp, axis=1).mean())
+            err = gt_reprojection_error(
+                res.cam_from_world, first.query_camera,
+                np.concatenate([s.keypoints2d[s.gt_pairs[:, 1]] for s in group]),
+                np.concatenate([s.xyz3d[s.gt_pairs[:, 0]] for s in group]))
         errors.append(err)
 
     def quantiles(v):

@@ -378,6 +378,18 @@ def check_estimate_names(
     )
 
 
+def gt_reprojection_error(cam_from_world: Rigid3d, camera, keypoints: np.ndarray,
+                          xyz: np.ndarray) -> float:
+    """Mean pixel distance between the ground-truth matches' keypoints and their 3D points
+    projected with an estimated pose (spec §4); ∞ with no match or a point behind the camera."""
+    if len(keypoints) == 0:
+        return math.inf
+    cam = cam_from_world.transform(xyz)
+    if not np.all(cam[:, 2] > 0):
+        return math.inf
+    return float(np.linalg.norm(camera.project(cam) - keypoints, axis=1).mean())
+
+
 def reprojection_auc(
     errors: Sequence[float], thresholds: Sequence[float] = (1, 5, 10)
 ) -> dict[float, float]:

@@ -9,7 +9,7 @@ import pytest
 import dgcloc
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera, Rigid3d
-from dgcloc.training import synthetic
+from dgcloc.training import render, synthetic
 from dgcloc.training.samples import item_rng
 
 # The bundled demo photos: textures without the shared datasets.
@@ -18,15 +18,15 @@ TEXTURES = Path(dgcloc.__file__).parent / "data" / "sacre_coeur"
 
 @pytest.fixture(scope="module")
 def bank():
-    return synthetic.TextureBank.from_folders(TEXTURES, max_side=320)
+    return render.TextureBank.from_folders(TEXTURES, max_side=320)
 
 
-def two_planes() -> synthetic.PlanarScene:
+def two_planes() -> render.PlanarScene:
     """A 1×1 m square at z = 2 in front of a 20×20 m wall at z = 5 (camera at the origin)."""
     origin = np.array([[-0.5, -0.5, 2.0], [-10.0, -10.0, 5.0]])
     u = np.array([[1.0, 0, 0], [20.0, 0, 0]])
     v = np.array([[0, 1.0, 0], [0, 20.0, 0]])
-    return synthetic.PlanarScene(
+    return render.PlanarScene(
         kind="test", origin=origin, u=u, v=v, texture=np.zeros(2, int),
         texels_per_m=np.full(2, 100.0), tex_offset=np.zeros((2, 2)), shade=np.ones((2, 3)),
         camera_lo=np.full(3, -1.0), camera_hi=np.full(3, 1.0), solids=[],
@@ -35,7 +35,7 @@ def two_planes() -> synthetic.PlanarScene:
 
 def test_pixel_grid_is_the_camera_convention():
     cam = Camera("PINHOLE", 64, 48, (50.0, 55.0, 31.0, 25.0))
-    xs, ys = synthetic._grid(cam)
+    xs, ys = render._grid(cam)
     pix = np.array([[0, 0], [63, 47], [10, 20]], float)
     np.testing.assert_allclose(np.c_[xs[[0, 63, 10]], ys[[0, 47, 20]]], cam.bearings(pix),
                                atol=1e-6)
@@ -44,7 +44,7 @@ def test_pixel_grid_is_the_camera_convention():
 def test_nearest_hit_gives_occlusion():
     scene = two_planes()
     cam = Camera("PINHOLE", 100, 100, (100.0, 100.0, 50.0, 50.0))
-    t, plane, a, b = synthetic.cast_pixels(scene, cam, Rigid3d())
+    t, plane, a, b = render.cast_pixels(scene, cam, Rigid3d())
     assert plane[50, 50] == 0 and t[50, 50] == pytest.approx(2.0)
     assert plane[0, 0] == 1 and t[0, 0] == pytest.approx(5.0)
     assert a[50, 50] == pytest.approx(0.5 + 0.5 / 100 / 0.5 * 1.0, abs=0.01)
@@ -63,11 +63,11 @@ def test_cast_pixels_equals_cast_rays_on_random_scenes(bank):
     for kind in synthetic.KINDS:
         scene = synthetic.build_scene(kind, rng, bank)
         pose = src._db_pose(scene, rng)
-        t, plane, _, _ = synthetic.cast_pixels(scene, cam, pose)
-        xs, ys = synthetic._grid(cam)
+        t, plane, _, _ = render.cast_pixels(scene, cam, pose)
+        xs, ys = render._grid(cam)
         rays = np.stack(np.broadcast_arrays(xs[None], ys[:, None], np.float32(1)), -1)
         dirs = rays.reshape(-1, 3) @ pose.rotation.astype(np.float32)
-        t_ref, plane_ref, _, _ = synthetic.cast_rays(scene, pose.origin_of_source, dirs)
+        t_ref, plane_ref, _, _ = render.cast_rays(scene, pose.origin_of_source, dirs)
         assert (plane.ravel() == plane_ref).mean() > 0.999, kind
         hit = np.isfinite(t_ref)
         np.testing.assert_allclose(t.ravel()[hit], t_ref[hit], rtol=1e-3)
@@ -77,7 +77,7 @@ def test_bilinear_lookup_mirrors():
     tex = np.arange(4 * 4 * 3, dtype=np.uint8).reshape(4, 4, 3) * 3
     x = np.array([0.0, 3.0, -1.0, 4.0, 5.0, 1.5])
     y = np.zeros(6)
-    got = synthetic._bilinear(tex, x, y)
+    got = render._bilinear(tex, x, y)
     # Mirrored repeat: texel -1 → 0, 4 → 3, 5 → 2; 1.5 is the mean of texels 1 and 2.
     expected = tex[0, [0, 3, 0, 3, 2, 1]].astype(np.float32)
     expected[5] = (tex[0, 1].astype(np.float32) + tex[0, 2]) / 2
@@ -89,15 +89,15 @@ def test_look_at_centres_the_target():
     pose = synthetic.look_at(center, target)
     p = pose.transform(target)
     assert p[2] > 0 and np.allclose(p[:2], 0, atol=1e-9)
-    above = pose.transform(target + synthetic.UP)
+    above = pose.transform(target + render.UP)
     assert above[1] < 0  # image y points down
-    assert synthetic.look_at(center, center + synthetic.UP) is None
+    assert synthetic.look_at(center, center + render.UP) is None
 
 
 def test_samples_are_seeded_and_geometrically_exact(bank):
     config = synthetic.SyntheticConfig(kinds=("facades", "room"))
     a = synthetic.SyntheticSource(bank, config).sample(0, seed=7)
-    b = synthetic.SyntheticSource(synthetic.TextureBank.from_folders(TEXTURES, max_side=320),
+    b = synthetic.SyntheticSource(render.TextureBank.from_folders(TEXTURES, max_side=320),
                                   config).sample(0, seed=7)
     assert a.equals(b)
     assert a.name.startswith("synthetic:7:0:")
@@ -133,16 +133,16 @@ def test_back_projection_lands_on_the_first_hit(bank):
 
 def test_bad_texture_input(tmp_path):
     with pytest.raises(DgclocError, match="texture folder not found"):
-        synthetic.TextureBank.from_folders(tmp_path / "none")
+        render.TextureBank.from_folders(tmp_path / "none")
     with pytest.raises(DgclocError, match="no images found"):
-        synthetic.TextureBank.from_folders(tmp_path)
+        render.TextureBank.from_folders(tmp_path)
     with pytest.raises(DgclocError, match="unknown scene kinds"):
         synthetic.SyntheticConfig(kinds=("cave",))
 
 
 def test_featureless_textures_fail_with_a_clear_error(tmp_path):
     cv2.imwrite(str(tmp_path / "grey.png"), np.full((64, 64, 3), 128, np.uint8))
-    src = synthetic.SyntheticSource(synthetic.TextureBank.from_folders(tmp_path),
+    src = synthetic.SyntheticSource(render.TextureBank.from_folders(tmp_path),
                                     synthetic.SyntheticConfig(max_attempts=2))
     with pytest.raises(DgclocError, match="textures have structure"):
         src.sample(0)

@@ -15,7 +15,8 @@ from dgcloc.demo import DEMO_IMAGES
 from dgcloc.errors import DgclocError
 from dgcloc.model import load_matcher
 from dgcloc.training.cache import main as build_cache
-from dgcloc.training.trainer import TrainConfig, Trainer
+from dgcloc.training.config import TrainConfig
+from dgcloc.training.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -159,7 +160,7 @@ def test_weights_record_the_keypoints_they_were_trained_on(tmp_path, caches, cap
     from dgcloc.match import check_detector
     from dgcloc.model import read_detector
     from dgcloc.training.cache_format import read_samples, write_samples
-    from dgcloc.training.trainer import export_weights
+    from dgcloc.training.checkpoints import export_weights
 
     train, val = caches
     xfeat = tmp_path / "xfeat.h5"

@@ -587,7 +587,8 @@ def test_cached_dataset_outlier_control_per_epoch(tmp_path):
 def test_natural_fraction_mixes_stored_and_controlled_samples(tmp_path):
     """The schedule towards natural ratios: a fraction of the items come as stored, drawn per
     (seed, epoch, item); the trainer ramps it linearly."""
-    from dgcloc.training.trainer import TrainConfig, Trainer
+    from dgcloc.training.config import TrainConfig
+    from dgcloc.training.trainer import Trainer
 
     stored = toy_samples(40)
     path = cache_format.write_samples(tmp_path / "s.h5", stored)

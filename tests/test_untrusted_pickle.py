@@ -29,8 +29,10 @@ from dgcloc.errors import DgclocError
 from dgcloc.io.safe_load import load_torch_file
 from dgcloc.model import DGCGNN, DGCGNNConfig, WeightsError, import_authors_checkpoint, load_matcher
 from dgcloc.training import cache as cache_module
+from dgcloc.training.checkpoints import export_weights, load_checkpoint
+from dgcloc.training.config import TrainConfig
 from dgcloc.training.sfm_samples import SfmScene
-from dgcloc.training.trainer import TrainConfig, Trainer, export_weights, load_checkpoint
+from dgcloc.training.trainer import Trainer
 
 PAYLOADS = ("os.system", "exec", "subprocess")
 TORCH_FILES = ("training", "weights", "lightning", "raw")

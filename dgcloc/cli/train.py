@@ -62,7 +62,7 @@ def train(
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config).")] = None,
 ):
     """Train the DGC-GNN matcher (spec §3); also under `torchrun --nproc_per_node K`."""
-    from ..training.trainer import TrainConfig
+    from ..training.config import TrainConfig
     from ..training.trainer import main as train_main
 
     check_count("--max-steps", max_steps)

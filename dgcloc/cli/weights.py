@@ -34,7 +34,7 @@ def export(
     = False,
 ):
     """Turn a training checkpoint into a weights file for --weights."""
-    from ..training.trainer import export_weights
+    from ..training.checkpoints import export_weights
 
     step = export_weights(src, dst, half=half)
     console.print(f"weights: {dst} (step {step})")

@@ -49,7 +49,8 @@ _ALLOWED = {
 # Imported on first use: dgcloc's own modules import this one.
 _DATACLASSES = {
     ("dgcloc.model.config", "DGCGNNConfig"),
-    ("dgcloc.training.trainer", "TrainConfig"),
+    ("dgcloc.training.config", "TrainConfig"),
+    ("dgcloc.training.trainer", "TrainConfig"),  # its home in checkpoints before 2026-12-22
 }
 _STUBBED_PACKAGES = ("pytorch_lightning", "lightning", "lightning_fabric")
 

@@ -146,6 +146,7 @@ def make_source(
     without it they are refused, since unpickling a crafted file runs its code.
     """
     from ..datasets.sevenscenes import scene_frames
+    from .render import TextureBank
     from .rgbd_samples import RgbdSampleConfig, RgbdSource, read_scannet
     from .sfm_samples import (
         TRAIN_EXTRACT,
@@ -155,7 +156,7 @@ def make_source(
         colmap_scene_from_images,
         scene_for,
     )
-    from .synthetic import KINDS, SyntheticConfig, SyntheticSource, TextureBank
+    from .synthetic import KINDS, SyntheticConfig, SyntheticSource
 
     if detector != "sift" and kind != "sfm":
         raise DgclocError(f"--detector {detector} is for sfm samples; {kind} samples use SIFT")

@@ -15,7 +15,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,124 +25,21 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from ..errors import DgclocError
-from ..evaluation import matching_precision, reprojection_auc
+from ..evaluation import gt_reprojection_error, matching_precision, reprojection_auc
 from ..geometry import Rigid3d
 from ..io.atomic import atomic_path, write_text_atomic
 from ..io.plain_json import json_default
-from ..io.safe_load import first_line, load_torch_file
+from ..io.safe_load import first_line
 from ..model import DGCGNN, MATCH_THRESHOLD, DGCGNNConfig, load_matcher, save_matcher
 from ..model.losses import OT_LOSSES, classifier_loss
-from ..options import (
-    COUNT,
-    NON_NEGATIVE_INT,
-    POSITIVE,
-    UNIT_INTERVAL,
-    bounded,
-    check_fields,
-    check_number,
-)
 from ..pnp import confs as pnp_confs
 from ..pnp import estimate_pose
 from .cache import make_source
+from .checkpoints import load_checkpoint, trained_detector
+from .config import TrainConfig
+from .curves import plot_curves
 from .datasets import CachedSampleDataset, SyntheticDataset
 from .samples import MatchingSample, classifier_labels
-
-SELECT_BY = ("loss", "auc@1", "auc@5", "auc@10", "precision")
-
-
-@dataclass
-class TrainConfig:
-    """Everything a run depends on; saved in every checkpoint."""
-
-    output: str = "outputs/train"
-    train_caches: list[str] = field(default_factory=list)
-    val_caches: list[str] = field(default_factory=list)
-    # on-the-fly renders added to every training epoch
-    synthetic_per_epoch: int = bounded(0, NON_NEGATIVE_INT, "synthetic_per_epoch")
-    synthetic_textures: list[str] = field(default_factory=list)
-    model: dict = field(default_factory=dict)  # DGCGNNConfig overrides
-    # Weights to start from (dgcloc's or the authors' format); their configuration is the
-    # model's, so ``model`` must then be empty. None: a fresh model seeded by ``seed``.
-    init_weights: str | None = None
-    # Parameters whose names start with one of these module names stay fixed
-    # (e.g. ["pos_encoder", "color_encoder"] adapts only the later layers).
-    freeze: list[str] = field(default_factory=list)
-    loss: str = "reference"  # OT loss: "reference" (spec §3.1) | "balanced" (LightGlue's)
-    lr: float = bounded(1e-3, POSITIVE, "lr")
-    batch_size: int = bounded(8, COUNT, "batch_size")
-    epochs: int = bounded(50, COUNT, "epochs")
-    max_steps: int | None = bounded(None, COUNT)
-    # Budget of training time (steps only, not validation); a resumed run counts the time
-    # its checkpoint already spent.
-    max_minutes: float | None = bounded(None, POSITIVE, "max_minutes")
-    seed: int = bounded(93, NON_NEGATIVE_INT)
-    # Outlier ratio range drawn per sample (spec §1.7); None: natural ratios, every keypoint
-    # and point of the pair as localization sees them (85-95 % of the 2D side are outliers).
-    outlier_rate: tuple[float, float] | None = (0.5, 0.5)
-    # Schedule from controlled towards natural ratios: (fraction of the samples taken at their
-    # natural ratio at epoch 0, the fraction from epoch ``ramp`` on, ramp), linear between.
-    # None: every sample controlled by outlier_rate.
-    natural_schedule: tuple[float, float, int] | None = None
-    npts: tuple[int, int] = (100, 1024)
-    # steps between resumable checkpoints
-    checkpoint_every: int = bounded(50, COUNT, "checkpoint_every")
-    # steps between kept weight snapshots (snapshots/step-NNNNNN.pt), the candidates of a
-    # checkpoint selection by localization (pipelines/shipped_model/select_by_localization.py)
-    snapshot_every: int | None = bounded(None, COUNT, "snapshot_every")
-    num_threads: int | None = bounded(None, COUNT, "num_threads")
-    device: str = "auto"
-    # Validation metric that picks best.ckpt: "loss" (lowest, the reference's choice), or
-    # "auc@1" / "auc@5" / "auc@10" / "precision" (highest). The validation loss can rise
-    # while matching improves (docs/model_card.md).
-    select_by: str = "loss"
-
-    def __post_init__(self) -> None:
-        if self.select_by not in SELECT_BY:
-            raise DgclocError(f"select_by must be one of {', '.join(SELECT_BY)}, "
-                              f"got {self.select_by!r}")
-        if self.loss not in OT_LOSSES:
-            raise DgclocError(f"loss must be one of {', '.join(OT_LOSSES)}, got {self.loss!r}")
-        if self.init_weights is not None and self.model:
-            raise DgclocError("give either init_weights or model overrides: the weights carry "
-                              "their own configuration")
-        check_fields(self)
-        if self.natural_schedule is not None:
-            schedule = self.natural_schedule
-            if not isinstance(schedule, list | tuple) or len(schedule) != 3:
-                raise DgclocError("natural_schedule must be [start fraction, end fraction, "
-                                  f"ramp epochs], got {schedule!r}")
-            for value in schedule[:2]:
-                check_number("natural_schedule", value, UNIT_INTERVAL)
-            check_number("natural_schedule ramp", schedule[2], COUNT)
-        for name, bounds in (("outlier_rate", UNIT_INTERVAL), ("npts", COUNT)):
-            pair = getattr(self, name)
-            if pair is None and name == "outlier_rate":
-                continue
-            if not isinstance(pair, list | tuple) or len(pair) != 2:
-                raise DgclocError(f"{name} must be a [low, high] pair, got {pair!r}")
-            for value in pair:
-                check_number(name, value, bounds)
-            if pair[0] > pair[1]:
-                raise DgclocError(f"{name} must be [low, high] with low ≤ high, got {pair!r}")
-
-    @classmethod
-    def from_file(cls, path: Path, **overrides) -> TrainConfig:
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise DgclocError("file not found", path) from None
-        except json.JSONDecodeError as err:
-            raise DgclocError(f"not valid JSON ({err})", path) from None
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise DgclocError(f"unknown training options {sorted(unknown)}", path)
-        data.update({k: v for k, v in overrides.items() if v is not None})
-        try:
-            return cls(**data)
-        except DgclocError as err:
-            raise DgclocError(str(err), path) from None
 
 
 @dataclass
@@ -160,58 +57,6 @@ def _rank_world() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
-
-
-_STATE_KEYS = ("config", "model", "optimizer", "epoch", "batch_index", "step", "best_val",
-               "history", "val_history")
-
-
-def load_checkpoint(path: Path) -> dict:
-    """A training checkpoint's state (``last.ckpt``, ``best.ckpt``) on CPU, read without
-    running pickled code (:func:`~dgcloc.io.safe_load.load_torch_file`), with clear errors."""
-    path = Path(path)
-    state = load_torch_file(path, "training checkpoint")
-    if not isinstance(state, dict) or state.get("format") != "dgcloc-train":
-        raise DgclocError("not a dgcloc training checkpoint", path)
-    if isinstance(state.get("config"), TrainConfig):
-        state["config"] = asdict(state["config"])
-    missing = [k for k in _STATE_KEYS if k not in state]
-    if missing:
-        raise DgclocError(f"training checkpoint lacks {missing}", path)
-    if not isinstance(state["config"], dict) or not isinstance(state["model"], dict):
-        raise DgclocError("training checkpoint has a malformed config or model", path)
-    return state
-
-
-def _trained_detector(train_sets: Sequence, init_weights: str | None) -> str | None:
-    """The keypoints the weights learn from: the detectors of the cached SfM and RGB-D samples
-    (synthetic renders have none) and of the start weights, joined by "+" (None: unknown)."""
-    from ..model import weights_detector
-
-    found = {ds.cache.source.get("config", {}).get("extract", {}).get("detector", "sift")
-             for ds in train_sets if isinstance(ds, CachedSampleDataset)
-             and ds.cache.source.get("kind") in ("sfm", "rgbd")}
-    start = None if init_weights is None else weights_detector(init_weights)
-    if start:
-        found |= set(start.split("+"))
-    return "+".join(sorted(found)) or None
-
-
-def export_weights(checkpoint: Path, weights: Path, half: bool = False) -> int:
-    """Write a training checkpoint's model as a weights file (what ``--weights`` loads;
-    ``half``: float16 storage, as the shipped weights). Returns the checkpoint's step."""
-    state = load_checkpoint(checkpoint)
-    try:
-        # The model's own configuration (a run from init_weights has no overrides); older
-        # checkpoints only hold the overrides.
-        config = state.get("model_config") or state["config"].get("model", {})
-        model = DGCGNN(DGCGNNConfig(**config))
-        model.load_state_dict(state["model"])
-    except (TypeError, ValueError, RuntimeError) as exc:
-        raise DgclocError(f"checkpoint does not fit the model ({first_line(exc)})",
-                          checkpoint) from None
-    save_matcher(model.eval(), weights, half=half, detector=state.get("detector"))
-    return int(state["step"])
 
 
 def _device(name: str) -> torch.device:
@@ -261,7 +106,7 @@ class Trainer:
         self.trainable = _unfrozen(self.model, cfg.freeze)
         self.optimizer = torch.optim.Adam(self.trainable, lr=cfg.lr)
         self.train_sets = self._train_sets()
-        self.detector = _trained_detector(self.train_sets, cfg.init_weights)
+        self.detector = trained_detector(self.train_sets, cfg.init_weights)
         self.val_sets = [CachedSampleDataset(Path(p), (0.0, 1.0), (10, 1024), cfg.seed)
                          for p in cfg.val_caches]
         self.epoch, self.batch_index, self.step = 0, 0, 0
@@ -534,42 +379,12 @@ def pose_metrics(model: DGCGNN, sample: MatchingSample, item: dict,
     res = estimate_pose(sample.name, sample.keypoints2d[m[:, 1]], sample.xyz3d[m[:, 0]],
                         sample.query_camera, pnp_confs["dgcgnn"])
     err = math.inf
-    if res.success and len(sample.gt_pairs):
-        cam = res.cam_from_world.transform(sample.xyz3d[sample.gt_pairs[:, 0]])
-        if np.all(cam[:, 2] > 0):
-            proj = sample.query_camera.project(cam)
-            err = float(np.linalg.norm(proj - sample.keypoints2d[sample.gt_pairs[:, 1]],
-                                       axis=1).mean())
+    if res.success:
+        err = gt_reprojection_error(res.cam_from_world, sample.query_camera,
+                                    sample.keypoints2d[sample.gt_pairs[:, 1]],
+                                    sample.xyz3d[sample.gt_pairs[:, 0]])
     return {"reprojection_error_px": err, "num_inliers": res.num_inliers,
             "num_matches": res.num_matches}
-
-
-def plot_curves(history: list[dict], val_history: list[dict], path: Path) -> None:
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 4), dpi=100)
-    ax1, ax2 = fig.subplots(1, 2)
-    if history:
-        steps = [h["step"] for h in history]
-        for key in ("loss", "ot_loss", "cls_loss"):
-            values = np.array([h[key] for h in history])
-            k = max(1, len(values) // 50)
-            smooth = np.convolve(values, np.ones(k) / k, mode="valid")
-            ax1.plot(steps[k - 1:], smooth, label=key)
-    val = [v for v in val_history if "loss" in v and math.isfinite(v["loss"])]
-    if val:
-        ax1.plot([v["step"] for v in val], [v["loss"] for v in val], "o-", label="val loss")
-        for key in ("auc@1", "auc@5", "auc@10"):
-            ax2.plot([v["step"] for v in val], [v[key] for v in val], "o-", label=key)
-    for ax, ylabel in ((ax1, "loss"), (ax2, "val reprojection AUC (%)")):
-        ax.set_xlabel("step")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-        if ax.get_lines():
-            ax.legend()
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
 
 
 def main(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -> dict:
