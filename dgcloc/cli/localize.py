@@ -108,7 +108,7 @@ WHOLE_RUN_OPTIONS = (frozenset(DATASET_MODE_OPTIONS | STAGE_MODE_OPTIONS | {
     "images", "sfm", "holdout", "pairs_path", "adapt_minutes"})
     - {"dataset", "scene", "root", "route", "matches", "features", "map_path", "output_path"})
 PNP_OPTIONS = ("solver", "method", "max_error_px", "iterations", "confidence", "seed")
-THRESHOLDS = ("min_inliers", "min_coverage", "max_rival_ratio")
+RULE_THRESHOLDS = ("min_inliers", "min_coverage", "max_rival_ratio")
 
 
 def localize(
@@ -159,7 +159,7 @@ def localize(
     newest one).
     """
     check_count("--topk", topk)
-    thresholds = {k: ctx.params[k] for k in THRESHOLDS if ctx.params[k] is not None}
+    thresholds = {k: ctx.params[k] for k in RULE_THRESHOLDS if ctx.params[k] is not None}
     if thresholds and not verify:
         raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio are "
                           "verification thresholds; they cannot be given with --no-verify")

@@ -42,6 +42,7 @@ import numpy as np
 from dgcloc import confidence
 from dgcloc.benchmark_records import (
     PRECISION_THRESHOLD,
+    THRESHOLDS,
     RunRecord,
     load_records,
     merge_folds,
@@ -58,7 +59,7 @@ MAX_RIVAL_RATIO = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)
 # leave-one-scene-out still finds a false accept with it.
 MARGINS = (0.2, 0.35, 0.5)
 TOLERANCES = (0.0, 0.05, 0.1, *MARGINS)  # margins a clean rule is scored by when none keeps 20 %
-RECALL = (0.01, 2.0)
+RECALL = THRESHOLDS[0]  # (1 % of depth, 2°)
 
 
 def grid() -> list[VerifyConfig]:
