@@ -49,13 +49,13 @@ from .geometry import Camera, Rigid3d, camera_center
 from .io.atomic import write_text_atomic
 from .io.colmap import holdout_queries, read_model
 from .io.features import features_provenance
-from .io.text import read_pairs, write_pairs, write_poses
+from .io.text import write_poses
 from .localize import localize_all
 from .log import logger
 from .options import POSITIVE, Bounds, check_number
-from .pairs import retrieval_pairs
+from .pipeline import Scene, StageFiles, matches_fresh, prepare_stages, scene_of_model
 from .pnp import PnPConfig, confs
-from .provenance import existing_fingerprint, fingerprint
+from .provenance import fingerprint
 from .verification import VerifyConfig
 
 QUERY_EVERY = 5  # every 5th registered image is a query; also the number of folds
@@ -73,6 +73,12 @@ class PreparedScene:
     gt: dict[str, Rigid3d]
     db_names: list[str]
     depth: float
+
+    def run_scene(self, progress: bool = True) -> Scene:
+        """The fold as the run engine takes it: its db images' re-triangulated model, the
+        queries held out of it and their ground truth."""
+        return scene_of_model(self.images, self.db_model, self.queries, self.gt,
+                              progress=progress)
 
 
 def _reference(scene: BenchmarkScene, shared: Path, out: Path, progress: bool) -> Path:
@@ -143,9 +149,7 @@ def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
 class DetectorInputs(NamedTuple):
     """What one detector's runs on a prepared scene share."""
 
-    features: Path
-    smap: scene_map.SceneMap
-    pairs: Path
+    files: StageFiles  # features, map, retrieval
     extract_s: float  # per query
     map_mb: float  # the descriptor-free map file
     descriptor_mb: float  # what one descriptor per observation would add
@@ -165,31 +169,17 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     Each detector has its own features, map (re-triangulated for learned keypoints) and
     retrieval; SIFT's files keep their names."""
     out = Path(out)
-    wanted = sorted(set(prepared.db_names) | set(prepared.queries))
     topk = min(layout.TOPK, len(prepared.db_names))
+    scene = prepared.run_scene(progress)
     stages: dict[str, DetectorInputs] = {}
 
     def inputs(detector: str) -> DetectorInputs:
         if detector not in stages:
-            suffix = "" if detector == "sift" else f"-{detector}"
-            feature_path = out / f"features{suffix}.h5"
-            extract_stage.main(prepared.images, feature_path, wanted, detector,
-                               progress=progress)
-            map_path = out / f"map{suffix}.h5"
-            expected = scene_map.map_provenance(scene_map.map_settings(prepared.db_model),
-                                                features_provenance(feature_path))
-            if existing_fingerprint(map_path, "map") == expected.fingerprint:
-                smap = scene_map.SceneMap.load(map_path)  # re-triangulation is not redone
-            else:
-                smap = scene_map.main(prepared.db_model, feature_path, map_path,
-                                      progress=progress)
-            pairs_path = out / f"pairs-query{suffix}.txt"
-            write_pairs(pairs_path, retrieval_pairs(feature_path, list(prepared.queries),
-                                                    smap.image_names, topk))
-            info = smap.info(map_path)
+            stage = prepare_stages(scene, out, detector, topk=topk, progress=progress,
+                                   suffix="" if detector == "sift" else f"-{detector}")
+            info = stage.smap.info(stage.map_path)
             stages[detector] = DetectorInputs(
-                feature_path, smap, pairs_path,
-                query_extract_time(prepared, feature_path, detector),
+                stage, query_extract_time(prepared, stage.features, detector),
                 info["file_mb"], info["descriptor_map_mb"])
         return stages[detector]
 
@@ -198,14 +188,12 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
         # "dgcgnn+adapt5min": the dgcgnn matcher with that label's options (adapted weights)
         base, detector = label_parts(name)
         stage = inputs(detector)
-        feature_path, smap, pairs_path = stage.features, stage.smap, stage.pairs
+        feature_path, smap = stage.files.features, stage.files.smap
         matcher = matchers.create(base, **(matcher_options or {}).get(name, {}))
         matches_path = out / f"matches-{name}.h5"
-        lists = match_stage.topk_lists(read_pairs(pairs_path), prepared.queries, smap, topk)
-        expected = match_stage.provenance(features_provenance(feature_path), smap, lists,
-                                          matcher, topk, prepared.queries)
+        lists = stage.files.lists(topk, prepared.queries)
         timing = out / f"matches-{name}.time.json"
-        if existing_fingerprint(matches_path, "match") != expected.fingerprint \
+        if not matches_fresh(stage.files, matcher, topk, prepared.queries, matches_path) \
                 or not timing.exists():
             warm_up = out / f"matches-{name}-warmup.h5"  # weights loaded, kernels prepared
             first = dict(list(prepared.queries.items())[:1])

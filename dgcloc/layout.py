@@ -46,6 +46,13 @@ def covisibility_pairs(topk: int) -> str:
     return f"pairs-db-covis{topk}.txt"
 
 
+def with_suffix(name: str, suffix: str) -> str:
+    """``features.h5`` + ``-xfeat`` → ``features-xfeat.h5``: a second detector's stage file
+    beside the first's."""
+    stem, dot, ext = name.rpartition(".")
+    return f"{stem}{suffix}{dot}{ext}"
+
+
 def matches(matcher: str) -> str:
     return f"matches-{matcher}.h5"
 

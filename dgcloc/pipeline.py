@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import pycolmap
 from rich.console import Console
 
 from . import features as extract_stage
@@ -40,7 +41,7 @@ from .localize import localize_all, write_pose_outputs
 from .log import logger, plural
 from .options import COUNT, POSITIVE, bounded, check_fields
 from .pnp import PnPConfig, PoseResult, configure
-from .provenance import existing_fingerprint, file_digest, fingerprint
+from .provenance import Provenance, existing_fingerprint, file_digest, fingerprint
 from .report import JSON_NAME, print_report, write_report
 from .scene_map import SceneMap
 from .verification import VerifyConfig, default_for
@@ -143,6 +144,33 @@ class Scene:
     holdout: list[str] = field(default_factory=list)  # images of ``sfm`` that are queries
 
 
+def scene_of_model(
+    images: Path,
+    sfm: Path,
+    queries: Mapping[str, Camera],
+    gt: Mapping[str, Rigid3d] | None = None,
+    holdout: Sequence[str] = (),
+    model: pycolmap.Reconstruction | None = None,
+    progress: bool = True,
+) -> Scene:
+    """The scene of a COLMAP model's registered images but ``holdout``: its map is the
+    model's points tied to the run's keypoints (re-triangulated on learned ones)."""
+    model = model if model is not None else read_model(sfm)
+    holdout = list(holdout)
+    db_names = sorted(im.name for im in model.images.values() if im.has_pose)
+    db_names = [n for n in db_names if n not in set(holdout)]
+
+    def build(feature_path: Path) -> SceneMap:
+        smap = scene_map.map_of_model(model, feature_path, holdout, Path(feature_path).parent,
+                                      progress)
+        scene_map.check_not_empty(smap, sfm, holdout)
+        return smap
+
+    return Scene(images=Path(images), db_names=db_names, queries=dict(queries),
+                 build_map=build, map_settings=scene_map.map_settings(sfm, holdout),
+                 gt=dict(gt or {}), sfm=Path(sfm), holdout=holdout)
+
+
 def run(
     workdir: Path,
     images: Path,
@@ -176,29 +204,99 @@ def run(
     retrieval = None
     if pairs is not None:
         retrieval = pairs_stage.for_queries(read_pairs(pairs), query_cams, pairs)
-    if model is None:
-        model = read_model(sfm)
-    db_names = sorted(im.name for im in model.images.values() if im.has_pose)
-    db_names = [n for n in db_names if n not in set(holdout)]
-    in_model = sorted(set(query_cams) & set(db_names))
+    scene = scene_of_model(images, sfm, query_cams, gt_poses, holdout, model, progress)
+    scene.pairs = retrieval
+    in_model = sorted(set(query_cams) & set(scene.db_names))
     if in_model:
         logger.warning(
             f"{plural(len(in_model), 'query is a database image', 'queries are database images')}"
             f" of the model (e.g. {in_model[0]}), so the map still holds their own points; use "
             "--holdout to localize model images honestly")
-
-    def build(feature_path: Path) -> SceneMap:
-        smap = scene_map.map_of_model(model, feature_path, holdout, Path(feature_path).parent,
-                                      progress)
-        scene_map.check_not_empty(smap, sfm, holdout)
-        return smap
-
-    scene = Scene(
-        images=Path(images), db_names=db_names, queries=query_cams, build_map=build,
-        map_settings=scene_map.map_settings(sfm, holdout), gt=gt_poses, pairs=retrieval,
-        sfm=Path(sfm), holdout=holdout,
-    )
     return run_scene(scene, workdir, conf, title, progress, console)
+
+
+@dataclass
+class StageFiles:
+    """What the stages before matching left in a work directory: the features, the map and
+    the retrieval, each reused only when its recorded provenance is what this run would make."""
+
+    features: Path
+    features_prov: Provenance
+    map_path: Path
+    map_prov: Provenance
+    smap: SceneMap
+    pairs: Path
+    retrieval: dict[str, list[str]]
+
+    def lists(self, topk: int, queries: Mapping[str, Camera]) -> dict[str, list[str]]:
+        """Each query's first ``topk`` retrieved db images that the map holds."""
+        return match_stage.topk_lists(self.retrieval, queries, self.smap, topk, str(self.pairs))
+
+
+def prepare_stages(
+    scene: Scene,
+    workdir: Path,
+    detector: str = "sift",
+    max_keypoints: int = 1024,
+    topk: int = layout.TOPK,
+    progress: bool = True,
+    suffix: str = "",
+    timings: dict[str, float] | None = None,
+) -> StageFiles:
+    """extract → map → pairs for ``scene`` in ``workdir``: the one engine the whole run, the
+    localization benchmark and the demo's capture case share. ``suffix`` keeps a second
+    detector's files beside the first's (``features-xfeat.h5``); ``timings`` gets each
+    stage's seconds."""
+    timings = {} if timings is None else timings
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    queries = scene.queries
+
+    t = time.perf_counter()
+    feature_path = workdir / layout.with_suffix(layout.FEATURES, suffix)
+    extract_conf = extract_stage.with_max_keypoints(extract_stage.confs[detector], max_keypoints)
+    features_prov = extract_stage.provenance(scene.images, extract_conf)
+    fresh = existing_fingerprint(feature_path, "extract") == features_prov.fingerprint
+    wanted = sorted(set(scene.db_names) | set(queries))
+    if not fresh or set(wanted) - set(list_h5_names(feature_path)):
+        extract_stage.main(scene.images, feature_path, wanted, extract_conf,
+                           overwrite=not fresh, progress=progress)
+    timings["extract"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    map_path = workdir / layout.with_suffix(layout.MAP, suffix)
+    map_prov = scene_map.map_provenance(scene.map_settings, features_prov)
+    if existing_fingerprint(map_path, "map") == map_prov.fingerprint:
+        smap = SceneMap.load(map_path)
+    else:
+        smap = scene.build_map(feature_path)
+        smap.provenance = map_prov
+        smap.save(map_path)
+    timings["map"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    pairs_path = workdir / layout.with_suffix(layout.QUERY_PAIRS, suffix)
+    book = _PairsBook(workdir)
+    if scene.pairs is not None:
+        retrieval = pairs_stage.main(pairs_path, smap, queries=list(queries), given=scene.pairs)
+        book.record(pairs_path, fingerprint(given=retrieval))
+    else:
+        fp_pairs = fingerprint(map=map_prov.fingerprint, queries=sorted(queries), topk=topk)
+        if not book.fresh(pairs_path, fp_pairs):
+            pairs_stage.main(pairs_path, smap, feature_path, list(queries), topk)
+            book.record(pairs_path, fp_pairs)
+        retrieval = read_pairs(pairs_path)
+    timings["pairs"] = time.perf_counter() - t
+    return StageFiles(feature_path, features_prov, map_path, map_prov, smap, pairs_path,
+                      retrieval)
+
+
+def matches_fresh(stage: StageFiles, matcher, topk: int, queries: Mapping[str, Camera],
+                  matches_path: Path) -> bool:
+    """Whether ``matches_path`` holds what ``matcher`` would make of these queries now."""
+    expected = match_stage.provenance(stage.features_prov, stage.smap,
+                                      stage.lists(topk, queries), matcher, topk, queries)
+    return existing_fingerprint(matches_path, "match") == expected.fingerprint
 
 
 def run_scene(
@@ -214,79 +312,36 @@ def run_scene(
     conf = conf or RunConfig()
     console = console or Console()
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     query_cams = scene.queries
-
+    stage = prepare_stages(scene, workdir, conf.detector, conf.max_keypoints, conf.topk,
+                           progress, timings=timings)
     t = time.perf_counter()
-    feature_path = workdir / layout.FEATURES
-    extract_conf = extract_stage.with_max_keypoints(
-        extract_stage.confs[conf.detector], conf.max_keypoints
-    )
-    features_prov = extract_stage.provenance(scene.images, extract_conf)
-    fresh = existing_fingerprint(feature_path, "extract") == features_prov.fingerprint
-    wanted = sorted(set(scene.db_names) | set(query_cams))
-    if not fresh or set(wanted) - set(list_h5_names(feature_path)):
-        extract_stage.main(scene.images, feature_path, wanted, extract_conf,
-                           overwrite=not fresh, progress=progress)
-    timings["extract"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    map_path = workdir / layout.MAP
-    map_prov = scene_map.map_provenance(scene.map_settings, features_prov)
-    if existing_fingerprint(map_path, "map") == map_prov.fingerprint:
-        smap = SceneMap.load(map_path)
-    else:
-        smap = scene.build_map(feature_path)
-        smap.provenance = map_prov
-        smap.save(map_path)
-    timings["map"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    pairs_path = workdir / layout.QUERY_PAIRS
-    book = _PairsBook(workdir)
-    if scene.pairs is not None:
-        retrieval = pairs_stage.main(pairs_path, smap, queries=list(query_cams),
-                                     given=scene.pairs)
-        book.record(pairs_path, fingerprint(given=retrieval))
-    else:
-        fp_pairs = fingerprint(map=map_prov.fingerprint, queries=sorted(query_cams),
-                               topk=conf.topk)
-        if not book.fresh(pairs_path, fp_pairs):
-            pairs_stage.main(pairs_path, smap, feature_path, list(query_cams), conf.topk)
-            book.record(pairs_path, fp_pairs)
-        retrieval = read_pairs(pairs_path)
-    timings["pairs"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    matches_path = workdir / layout.matches(conf.matcher)
     options = dict(conf.matcher_options)
     if conf.adapt_minutes is not None:
-        options["weights"] = adapted_weights(scene, workdir, map_prov.fingerprint,
+        options["weights"] = adapted_weights(scene, workdir, stage.map_prov.fingerprint,
                                              conf.adapt_minutes, options.get("weights"),
                                              progress, console)
         timings["adapt"] = time.perf_counter() - t
         t = time.perf_counter()
     matcher = matchers.create(conf.matcher, **options)
-    lists = match_stage.topk_lists(retrieval, query_cams, smap, conf.topk, str(pairs_path))
-    expected = match_stage.provenance(features_prov, smap, lists, matcher, conf.topk,
-                                      query_cams)
-    if existing_fingerprint(matches_path, "match") != expected.fingerprint:
-        match_stage.main(feature_path, smap, lists, query_cams, matches_path, matcher,
-                         conf.topk, progress)
+    matches_path = workdir / layout.matches(conf.matcher)
+    if not matches_fresh(stage, matcher, conf.topk, query_cams, matches_path):
+        match_stage.main(stage.features, stage.smap, stage.lists(conf.topk, query_cams),
+                         query_cams, matches_path, matcher, conf.topk, progress)
     timings["match"] = time.perf_counter() - t
 
     t = time.perf_counter()
     verify = conf.verify or default_for(conf.matcher, "adapted_to_map" in matcher.describe(),
                                         conf.detector)
-    results, inputs = localize_all(feature_path, smap, matches_path, query_cams, conf.pnp,
-                                   progress, verify)
+    results, inputs = localize_all(stage.features, stage.smap, matches_path, query_cams,
+                                   conf.pnp, progress, verify)
     poses_path, log_path = write_pose_outputs(workdir / layout.POSES, results, conf.pnp,
                                               query_cams, inputs, verify)
     timings["localize"] = time.perf_counter() - t
 
     title = title or f"dgcloc localize ({conf.matcher}, top-{conf.topk})"
-    extra = run_facts(smap, map_path, results, conf)
+    extra = run_facts(stage.smap, stage.map_path, results, conf)
     extra["images"] = str(scene.images.resolve())
     extra["provenance"] = inputs
     report_path = workdir / JSON_NAME
