@@ -42,7 +42,7 @@ from .benchmark_records import (
     save_records,
 )
 from .benchmark_report import write_report
-from .benchmark_scenes import BenchmarkScene, select_scenes
+from .benchmark_scenes import Capture, select_scenes
 from .errors import DgclocError
 from .evaluation import pose_error
 from .geometry import Camera, Rigid3d, camera_center
@@ -65,7 +65,7 @@ QUERY_EVERY = 5  # every 5th registered image is a query; also the number of fol
 class PreparedScene:
     """The inputs of one benchmark scene, as :func:`prepare` leaves them on disk."""
 
-    scene: BenchmarkScene
+    scene: Capture
     fold: int
     images: Path
     db_model: Path
@@ -81,7 +81,7 @@ class PreparedScene:
                               progress=progress)
 
 
-def _reference(scene: BenchmarkScene, shared: Path, out: Path, progress: bool) -> Path:
+def _reference(scene: Capture, shared: Path, out: Path, progress: bool) -> Path:
     from .sfm import reconstruct
 
     root = Path(shared) / scene.path
@@ -113,7 +113,7 @@ def scene_depth(model_dir: Path) -> float:
     return float(np.median(np.concatenate(distances)))
 
 
-def prepare(scene: BenchmarkScene, shared: Path, out: Path, fold: int = 0,
+def prepare(scene: Capture, shared: Path, out: Path, fold: int = 0,
             progress: bool = True) -> PreparedScene | None:
     """Reference model, the queries of ``fold`` and the map model re-triangulated without them
     (cached); None when the fold holds no image."""

@@ -16,8 +16,10 @@ Split = Literal["validation", "evaluation"]
 
 
 @dataclass(frozen=True)
-class BenchmarkScene:
-    """One real capture of the benchmark; ``path`` is relative to the shared folder."""
+class Capture:
+    """One real capture of the localization benchmark (``dgcloc benchmark localization
+    --scene kermit``), as opposed to a dataset's benchmark scene (``dgcloc localize --scene
+    chess``, :mod:`dgcloc.datasets`); ``path`` is relative to the shared folder."""
 
     name: str
     path: str
@@ -33,41 +35,41 @@ class BenchmarkScene:
         return root / "images" if (root / "images").is_dir() else root
 
 
-SCENES: tuple[BenchmarkScene, ...] = (
-    BenchmarkScene("british_museum", "data/train/vggsfm_british_museum", "validation", "sfm",
+SCENES: tuple[Capture, ...] = (
+    Capture("british_museum", "data/train/vggsfm_british_museum", "validation", "sfm",
                    "CC BY-NC 4.0 (evaluation only)", "Internet photos, landmark facade"),
     # Not trained on by the shipped model; a model trained on them must drop them from here.
-    BenchmarkScene("et", "data/train/bundler_et", "validation", "sfm", "GPL",
+    Capture("et", "data/train/bundler_et", "validation", "sfm", "GPL",
                    "plush toy on books, indoor"),
-    BenchmarkScene("kermit", "data/train/bundler_kermit", "validation", "sfm", "GPL",
+    Capture("kermit", "data/train/bundler_kermit", "validation", "sfm", "GPL",
                    "plush toy on a chair, indoor"),
-    BenchmarkScene("copr", "data/train/odm_copr", "validation", "sfm", "CC BY-SA 4.0",
+    Capture("copr", "data/train/odm_copr", "validation", "sfm", "CC BY-SA 4.0",
                    "low-altitude aerial, coastal dunes"),
     # A dense museum capture (CC BY-NC-SA 4.0, evaluation only): square crops of one camera
     # whose focal tag was removed, so one shared camera (its SOURCE.md).
-    BenchmarkScene("alexander", "data/train/vork_alexander", "validation", "sfm",
+    Capture("alexander", "data/train/vork_alexander", "validation", "sfm",
                    "CC BY-NC-SA 4.0 (evaluation only)", "marble head in a gallery, dense",
                    single_camera=True),
     # Not trained on by the shipped model (Apache-2.0, so a later model may train on it and
     # must then drop it from here).
-    BenchmarkScene("viking", "data/train/sfm_viking", "validation", "sfm", "Apache-2.0",
+    Capture("viking", "data/train/sfm_viking", "validation", "sfm", "Apache-2.0",
                    "painted figurine, ring of views, dense"),
-    BenchmarkScene("kitchen", "data/train/vggsfm_kitchen", "evaluation", "sfm",
+    Capture("kitchen", "data/train/vggsfm_kitchen", "evaluation", "sfm",
                    "CC BY-NC 4.0 (evaluation only)", "LEGO on a table, indoor 360°"),
-    BenchmarkScene("apple", "data/train/vggsfm_apple", "evaluation", "sfm",
+    Capture("apple", "data/train/vggsfm_apple", "evaluation", "sfm",
                    "CC BY-NC 4.0 (evaluation only)", "object on a table, indoor"),
-    BenchmarkScene("s06", "data/train/vggsfm_s06", "evaluation", "sfm",
+    Capture("s06", "data/train/vggsfm_s06", "evaluation", "sfm",
                    "CC BY-NC 4.0 (evaluation only)", "building entrance, outdoor"),
-    BenchmarkScene("statue", "data/train/vggsfm_statue", "evaluation", "sfm",
+    Capture("statue", "data/train/vggsfm_statue", "evaluation", "sfm",
                    "CC BY-NC 4.0 (evaluation only)", "statue in a station hall"),
-    BenchmarkScene("stairs", "data/real/7scenes_stairs_kapture", "evaluation", "7scenes",
+    Capture("stairs", "data/real/7scenes_stairs_kapture", "evaluation", "7scenes",
                    "MSR-LA (7-Scenes)", "7Scenes RGB-D frames, indoor"),
-    BenchmarkScene("sacre_coeur", "data/real/hloc_sacre_coeur/mapping", "evaluation", "sfm",
+    Capture("sacre_coeur", "data/real/hloc_sacre_coeur/mapping", "evaluation", "sfm",
                    "Flickr CC (hloc demo)", "tourist photos, wide baseline"),
 )
 
 
-def select_scenes(names: Sequence[str] = (), split: str = "all") -> list[BenchmarkScene]:
+def select_scenes(names: Sequence[str] = (), split: str = "all") -> list[Capture]:
     """The scenes named, or those of ``split`` (validation | evaluation | all)."""
     if split not in ("validation", "evaluation", "all"):
         raise DgclocError(f"--split must be validation, evaluation or all, got {split!r}")
