@@ -22,21 +22,19 @@ import numpy as np
 from rich.console import Console
 from rich.progress import track
 
-from . import features as extract_stage
-from . import layout, matchers, scene_map
+from . import layout, matchers
 from . import match as match_stage
-from . import pairs as pairs_stage
 from .benchmark_records import summarize
 from .benchmark_scenes import SCENES, select_scenes
 from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
 from .geometry import camera_center
 from .io.atomic import atomic_path, write_text_atomic
 from .io.colmap import holdout_queries, read_model
-from .io.features import features_provenance, read_features_many
+from .io.features import read_features_many
 from .io.h5 import open_h5
 from .io.matches import write_query_matches
 from .localize import localize_query, write_pose_outputs
-from .pipeline import RunConfig, run_facts
+from .pipeline import RunConfig, prepare_stages, run_facts, scene_of_model
 from .pnp import PnPConfig
 from .provenance import Provenance, write_h5
 from .report import comparison_table, print_report, write_report
@@ -108,29 +106,17 @@ def sacre_coeur(
     model_dir = reconstruct(DEMO_IMAGES, workdir / "sfm")
     timings["reference_sfm"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    console.print("[bold]2/5[/] SIFT keypoints + colours")
-    feature_path = workdir / layout.FEATURES
-    extract_stage.main(DEMO_IMAGES, feature_path, progress=progress)
-    timings["extract"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    console.print("[bold]3/5[/] descriptor-free map")
+    console.print("[bold]2-4/5[/] SIFT keypoints + colours, the descriptor-free map, "
+                  "retrieval (VLAD on RootSIFT)")
     model = read_model(model_dir)
-    full_map = scene_map.build_map(model, feature_path, progress=False)
-    features_prov = features_provenance(feature_path)
-    full_map.provenance = Provenance.create(
-        "map", scene_map.map_settings(model_dir), {"features": features_prov.fingerprint})
-    full_map.save(workdir / layout.MAP)
-    names = full_map.image_names
-    cameras, gt = holdout_queries(model_dir, names, model)
-    timings["map"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    console.print("[bold]4/5[/] retrieval (VLAD on RootSIFT), leave-one-out")
-    retrieval = pairs_stage.main(workdir / layout.QUERY_PAIRS, full_map, feature_path, names,
-                                 topk)
-    timings["pairs"] = time.perf_counter() - t
+    cameras, gt = holdout_queries(
+        model_dir, sorted(im.name for im in model.images.values() if im.has_pose), model)
+    # Every photo is a query against the map without it (below); the stages are the run's.
+    stage = prepare_stages(scene_of_model(DEMO_IMAGES, model_dir, cameras, gt, (), model,
+                                          progress=False),
+                           workdir, topk=topk, progress=progress, timings=timings)
+    feature_path, full_map, retrieval = stage.features, stage.smap, stage.retrieval
+    features_prov, names = stage.features_prov, full_map.image_names
 
     feats = read_features_many(feature_path, names)
     centers = np.array([camera_center(p) for p in gt.values()])
