@@ -22,7 +22,7 @@ from pathlib import Path
 from rich.console import Console
 
 from .errors import DgclocError
-from .io.atomic import write_text_atomic
+from .io.atomic import check_output, write_text_atomic
 from .layout import DEFAULT_WEIGHTS
 from .options import (
     COUNT,
@@ -134,6 +134,22 @@ def run_id(images: Path, sfm: Path, conf: AdaptConfig, holdout: Sequence[str] = 
                        recipe={k: v for k, v in asdict(conf).items() if k not in NOT_IDENTITY})
 
 
+RECORD_SUFFIXES = (".json", ".md", ".png")  # written beside the weights
+
+
+def check_outputs(output: Path, conf: AdaptConfig) -> Path:
+    """The weights path and the record beside it, checked before any sample is built: not the
+    start weights, and not a name the record files would write over."""
+    output = check_output(output, [conf.start_weights()])
+    if output.suffix.lower() in RECORD_SUFFIXES:
+        raise DgclocError(f"--output is the weights file; its record goes beside it as "
+                          f"{', '.join(RECORD_SUFFIXES)}, so it cannot end in "
+                          f"{output.suffix}: give a .pt path", output)
+    for path in (output.with_suffix(s) for s in RECORD_SUFFIXES):
+        check_output(path, [conf.start_weights()])
+    return output
+
+
 def budget_of(conf: AdaptConfig) -> dict:
     return {"steps": conf.steps} if conf.steps is not None else {"minutes": conf.minutes}
 
@@ -177,7 +193,7 @@ def main(
     from .training.trainer import Trainer
 
     console = console or Console()
-    output = Path(output)
+    output = check_outputs(output, conf)
     workdir = Path(workdir) if workdir is not None else output.with_name(f"{output.stem}_adapt")
     start = conf.start_weights()
     holdout = sorted(holdout)

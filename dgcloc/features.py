@@ -21,7 +21,7 @@ import numpy as np
 from rich.progress import track
 
 from .errors import DgclocError
-from .io.atomic import atomic_path
+from .io.atomic import atomic_path, check_output
 from .io.features import (
     Features,
     features_provenance,
@@ -240,7 +240,7 @@ def main(
         from .learned import require_xfeat
 
         require_xfeat()  # a missing extra is said before any file is touched
-    image_dir, feature_path = Path(image_dir), Path(feature_path)
+    image_dir, feature_path = Path(image_dir), check_output(feature_path)
     names = list_images(image_dir) if names is None else [check_image_name(n) for n in names]
     if not names:
         raise DgclocError("no images found", image_dir)

@@ -25,7 +25,7 @@ from .evaluation import Evaluation, check_gt_coverage, evaluate_poses
 from .features import detector_of
 from .geometry import Camera
 from .guided import GuidedConfig, guided_pass
-from .io.atomic import write_text_atomic
+from .io.atomic import check_output, write_text_atomic
 from .io.features import Features, check_image_size, read_features
 from .io.matches import QueryMatches, read_all_matches
 from .io.text import read_poses, read_query_list, write_poses
@@ -195,6 +195,10 @@ def main(
     the report stage to write.
     """
     console = console or Console()
+    inputs = [feature_path, map_path, matches_path, queries if isinstance(queries, Path) else None,
+              gt]
+    for output in (poses_path, log_for(Path(poses_path))):
+        check_output(output, inputs)
     conf = confs[conf] if isinstance(conf, str) else conf
     if queries is None:
         cameras = recorded_queries(matches_path)

@@ -11,7 +11,7 @@ from rich.progress import track
 from . import matchers
 from .errors import DgclocError
 from .geometry import Camera
-from .io.atomic import atomic_path
+from .io.atomic import atomic_path, check_output
 from .io.features import (
     Features,
     check_image_size,
@@ -154,6 +154,7 @@ def main(
     pairs_source: str = "the pairs",
 ) -> Path:
     """Match every query in ``queries`` against its top-``topk`` retrieved db images."""
+    check_output(matches_path, [feature_path, None if isinstance(map_path, SceneMap) else map_path])
     matcher = matchers.create(matcher) if isinstance(matcher, str) else matcher
     features_prov, scene_map = load_inputs(feature_path, map_path)
     check_detector(matcher, features_prov.settings, feature_path)

@@ -19,6 +19,7 @@ from rich.progress import track
 from scipy.cluster.vq import kmeans2
 
 from .errors import DgclocError
+from .io.atomic import check_output
 from .io.features import features_provenance, read_features_many
 from .io.text import write_pairs
 from .layout import TOPK
@@ -154,6 +155,7 @@ def main(
     holds both sides' descriptors, and the map must have been made from it); else, for the
     db images themselves, their ``topk`` most covisible images in the map.
     """
+    check_output(output, [feature_path, None if isinstance(map_path, SceneMap) else map_path])
     if given is not None:
         pairs = for_queries(given, queries) if queries is not None else {
             q: list(dbs) for q, dbs in given.items()}

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from .errors import DgclocError
 from .geometry import Camera, Rigid3d
-from .io.atomic import atomic_path
+from .io.atomic import atomic_path, check_output
 from .io.colmap import read_model
 from .io.features import features_provenance, read_features
 from .io.h5 import open_h5
@@ -416,6 +416,7 @@ def main(
     max_align_px: float | None = None,
 ) -> SceneMap:
     """Build and save the map of a COLMAP model; ``exclude`` = held-out images."""
+    check_output(map_path, [feature_path])
     exclude = sorted(set(exclude))
     if max_align_px is not None:
         check_number("--max-align-px", max_align_px, POSITIVE)

@@ -138,6 +138,16 @@ def stage_match(r: Run, **given) -> list:
     return ["match", *[v for kv in args.items() for v in kv]]
 
 
+def fifo(path: Path) -> Path:
+    os.mkfifo(path)
+    return path
+
+
+def link(path: Path, target: Path) -> Path:
+    path.symlink_to(target)
+    return path
+
+
 def whole(r: Run, *extra) -> list:
     return ["localize", "--images", r.images, "--sfm", r.model, "--holdout", QUERY,
             "--workdir", r.good, *extra]  # fails before any stage: verification is irrelevant
@@ -320,6 +330,29 @@ CASES: list[Case] = [
      ("no 'foo' route",)),
     ("--output in a whole run", lambda r, t: whole(r, "--output", t / "p.txt"), 1,
      ("--output is not used in a whole run",)),
+    # --- outputs that would destroy another file: refused before any work
+    ("match --output over its features",
+     lambda r, t: stage_match(r, **{"--output": r.good / "features.h5"}), 1,
+     ("is one of this command's inputs", "features.h5")),
+    ("localize --output over the map",
+     lambda r, t: ["localize", "--matches", r.good / "matches-sift-nn.h5", "--features",
+                   r.good / "features.h5", "--map", r.good / "map.h5", "--output",
+                   r.good / "map.h5"], 1, ("is one of this command's inputs", "map.h5")),
+    ("adapt --output of a record's name",
+     lambda r, t: ["adapt", "--images", r.images, "--sfm", r.model, "--output", t / "w.json",
+                   "--steps", 2], 1, ("cannot end in .json", "give a .pt path")),
+    ("adapt --output a folder",
+     lambda r, t: ["adapt", "--images", r.images, "--sfm", r.model, "--output", t,
+                   "--steps", 2], 1, ("the output is a folder",)),
+    ("adapt --output ''",
+     lambda r, t: ["adapt", "--images", r.images, "--sfm", r.model, "--output", "",
+                   "--steps", 2], 1, ("an output path is empty",)),
+    ("extract --output a pipe", lambda r, t: ["extract", "--images", r.images, "--output",
+                                              fifo(t / "f.h5")], 1,
+     ("not a regular file", "f.h5")),
+    ("extract --output a link",
+     lambda r, t: ["extract", "--images", r.images, "--output",
+                   link(t / "l.h5", r.good / "features.h5")], 1, ("the output is a link",)),
     ("map --output without features",
      lambda r, t: ["map", "--sfm", r.model, "--output", t / "map.h5"], 1,
      ("give --features or --workdir",)),
