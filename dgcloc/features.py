@@ -83,6 +83,30 @@ confs: dict[str, ExtractConfig] = {
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# Features are extracted at full resolution; SIFT's scale space of a 64-megapixel photo takes
+# about 4 GB. A small file can declare a far larger image (a 1 MB PNG of 20000 x 20000 zeros).
+MAX_MEGAPIXELS = 64
+
+
+def _declared_pixels(data: bytes) -> int | None:
+    """The pixel count an image file's header declares, read without decoding it; None when
+    the header is not one Pillow reads (OpenCV then decodes or refuses it)."""
+    import io
+    import re
+    import warnings
+
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as image:
+                return image.size[0] * image.size[1]
+    except Image.DecompressionBombError as err:  # Pillow says the size it refused
+        found = re.search(r"\((\d+) pixels\)", str(err))
+        return int(found.group(1)) if found else Image.MAX_IMAGE_PIXELS * 2 + 1
+    except Exception:  # not an image Pillow knows: OpenCV's decoder has the last word
+        return None
 
 
 def _truncation(data: bytes) -> str | None:
@@ -120,6 +144,11 @@ def read_image_rgb(path: Path) -> np.ndarray:
     problem = _truncation(data)
     if problem is not None:
         raise DgclocError(f"truncated image: {problem}", path)
+    pixels = _declared_pixels(data)
+    if pixels is not None and pixels > MAX_MEGAPIXELS * 1e6:
+        raise DgclocError(f"the image is {pixels / 1e6:.0f} megapixels, more than the "
+                          f"{MAX_MEGAPIXELS} dgcloc decodes (features are extracted at full "
+                          "resolution): downscale it", path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if image is None or image.size == 0:
         raise DgclocError("cannot read image (empty, truncated or not an image)", path)

@@ -4,6 +4,7 @@ import pytest
 
 from dgcloc import features
 from dgcloc.errors import DgclocError
+from dgcloc.features import MAX_MEGAPIXELS, read_image_rgb
 from dgcloc.io.features import list_h5_names, read_features
 
 
@@ -144,3 +145,36 @@ def test_main_refuses_unsafe_names(tmp_path, name, msg):
         features.main(images, tmp_path / "features.h5", names=["good.png", name], progress=False)
     assert repr(name) in str(err.value)
     assert not (tmp_path / "features.h5").exists()
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG of a few zero rows that declares ``width`` x ``height`` (a decompression bomb)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data)))
+
+    rows = zlib.compress(b"".join(b"\0" + bytes(width) for _ in range(4)))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0,
+                                                              0, 0, 0))
+            + chunk(b"IDAT", rows) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("kind", ["png 20000", "png 60000", "jpeg 65000"])
+def test_images_declaring_huge_sizes_are_refused_before_decoding(tmp_path, kind):
+    """A small file may declare a huge image; it is refused from its header alone (decoding a
+    20000 x 20000 PNG of zeros took 19 GB)."""
+    fmt, side = kind.split()
+    path = tmp_path / f"bomb.{fmt}"
+    if fmt == "png":
+        path.write_bytes(_png_header(int(side), int(side)))
+    else:
+        data = bytearray(cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes())
+        sof = data.find(b"\xff\xc0")
+        data[sof + 5:sof + 9] = int(side).to_bytes(2, "big") * 2
+        path.write_bytes(bytes(data))
+    with pytest.raises(DgclocError, match=f"{int(side) ** 2 / 1e6:.0f} megapixels, more than "
+                                          f"the {MAX_MEGAPIXELS}"):
+        read_image_rgb(path)
