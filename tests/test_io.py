@@ -265,3 +265,46 @@ def test_atomic_outputs_get_normal_permissions(tmp_path):
     os.umask(umask)
     assert (tmp_path / "out.txt").stat().st_mode & 0o777 == 0o666 & ~umask
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+
+
+@pytest.fixture(scope="module")
+def binary_model(tmp_path_factory):
+    """The Maupertuis model written in COLMAP's binary format by pycolmap."""
+    import pycolmap
+    from conftest import shared_path
+
+    out = tmp_path_factory.mktemp("model")
+    pycolmap.Reconstruction(shared_path("data", "real", "maupertuis_colmap_kapture",
+                                        "reconstruction")).write(out)
+    return out
+
+
+@pytest.mark.parametrize("name, corrupt, msg", [
+    ("points3D.bin", lambda b: b[:8] + b"\xff" * 64 + b[72:], "claims"),  # a track length
+    ("points3D.bin", lambda b: b[:-5], "more than the file holds"),
+    ("cameras.bin", lambda b: b[:-7], "ends inside a record"),
+    ("images.bin", lambda b: b[:-24], "more than the file holds"),
+    ("images.bin", lambda b: b + b"\0" * 3, "3 bytes follow its last record"),
+    ("cameras.bin", lambda b: b[:12] + (99).to_bytes(4, "little") + b[16:],
+     "unknown camera model id 99"),
+])
+def test_corrupt_binary_models_are_refused_before_pycolmap_reads_them(binary_model, tmp_path,
+                                                                      name, corrupt, msg):
+    """pycolmap trusts every count it reads: one corrupt track length drove it to 6 GB, and a
+    cameras.bin 7 bytes short was read with another principal point. Each is refused at once,
+    in one line naming the file."""
+    import shutil
+
+    from dgcloc.io.colmap import read_model
+
+    model = tmp_path / "model"
+    shutil.copytree(binary_model, model)
+    (model / name).write_bytes(corrupt((model / name).read_bytes()))
+    with pytest.raises(DgclocError, match=f"{name}: truncated or not a COLMAP {name}.*{msg}"):
+        read_model(model)
+
+
+def test_an_intact_binary_model_reads(binary_model):
+    from dgcloc.io.colmap import read_model
+
+    assert read_model(binary_model).num_points3D() > 0

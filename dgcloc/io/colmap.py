@@ -3,6 +3,8 @@ truncated, or the model has no points or no registered images."""
 
 from __future__ import annotations
 
+import math
+import struct
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -50,26 +52,84 @@ def holdout_queries(
     return cameras, poses
 
 
-# The smallest record of each binary model file (COLMAP's layout), e.g. a 3D point with an
-# empty track: id 8 + xyz 24 + rgb 3 + error 8 + track length 8 bytes.
-MIN_RECORD_BYTES = {"cameras.bin": 32, "images.bin": 74, "points3D.bin": 51}
+# Parameters per camera model id (COLMAP's models.h), for checking cameras.bin's layout.
+CAMERA_PARAMS = {0: 3, 1: 4, 2: 4, 3: 5, 4: 8, 5: 8, 6: 12, 7: 5, 8: 4, 9: 5, 10: 12, 11: 16,
+                 12: 4, 13: 5, 14: 3, 15: 4, 16: 6, 17: 2}
+
+
+class _Layout:
+    """A cursor over a binary model file that refuses reading past its end."""
+
+    def __init__(self, path: Path):
+        self.path, self.data, self.offset = path, path.read_bytes(), 0
+
+    def fail(self, why: str):
+        raise DgclocError(f"truncated or not a COLMAP {self.path.name} ({why}; "
+                          f"{len(self.data)} bytes)", self.path)
+
+    def take(self, fmt: str) -> tuple:
+        size = struct.calcsize(fmt)
+        if self.offset + size > len(self.data):
+            self.fail(f"it ends inside a record, at byte {self.offset}")
+        values = struct.unpack_from(fmt, self.data, self.offset)
+        self.offset += size
+        return values
+
+    def skip(self, count: int, record: int, what: str) -> None:
+        if count > (len(self.data) - self.offset) // record:
+            self.fail(f"a record at byte {self.offset} claims {count} {what}, more than the file "
+                      "holds")
+        self.offset += count * record
+
+    def name(self) -> None:
+        end = self.data.find(b"\0", self.offset)
+        if end < 0:
+            self.fail("an image name has no end")
+        self.offset = end + 1
+
+    def done(self) -> None:
+        if self.offset != len(self.data):
+            self.fail(f"{len(self.data) - self.offset} bytes follow its last record")
+
+
+def _check_cameras(f: _Layout) -> None:
+    (count,) = f.take("<Q")
+    for _ in range(count):
+        _, model, width, height = f.take("<IiQQ")
+        if model not in CAMERA_PARAMS:
+            f.fail(f"unknown camera model id {model}")
+        params = f.take(f"<{CAMERA_PARAMS[model]}d")
+        if not (width and height) or not all(math.isfinite(p) for p in params):
+            f.fail(f"a camera of {width} x {height} pixels with parameters {params}")
+    f.done()
+
+
+def _check_images(f: _Layout) -> None:
+    (count,) = f.take("<Q")
+    for _ in range(count):
+        f.take("<I7dI")  # id, cam_from_world (quaternion, translation), camera id
+        f.name()
+        (points,) = f.take("<Q")
+        f.skip(points, 24, "keypoints")  # x, y, point3D id
+    f.done()
+
+
+def _check_points(f: _Layout) -> None:
+    (count,) = f.take("<Q")
+    for _ in range(count):
+        f.take("<Q3d3Bd")  # id, xyz, rgb, error
+        (track,) = f.take("<Q")
+        f.skip(track, 8, "observations")  # image id, point2D index
+    f.done()
 
 
 def _check_binary_counts(model_dir: Path) -> None:
-    """Refuse a binary file whose record count cannot fit in it (truncated, or not COLMAP's).
-
-    pycolmap trusts the count in the header: a truncated points3D.bin makes it allocate for
-    the count it reads and fail after minutes, instead of at once.
-    """
-    for name, record in MIN_RECORD_BYTES.items():
+    """Walk each binary model file's records before pycolmap reads it: pycolmap trusts every
+    count it reads, so a truncated file or one corrupt track length makes it allocate for
+    that count (6 GB in 40 s) or read the next record's bytes as this one's (cy = 959.5 from
+    a cameras.bin 7 bytes short), instead of failing."""
+    for name, check in (("cameras.bin", _check_cameras), ("images.bin", _check_images),
+                        ("points3D.bin", _check_points)):
         path = model_dir / name
-        if not path.is_file():
-            continue
-        size = path.stat().st_size
-        with open(path, "rb") as f:
-            header = f.read(8)
-        count = int.from_bytes(header, "little") if len(header) == 8 else None
-        if count is None or 8 + count * record > size:
-            raise DgclocError(f"truncated or not a COLMAP {name} ({size} bytes cannot hold "
-                              f"{'its header' if count is None else f'{count} records'})",
-                              path)
+        if path.is_file():
+            check(_Layout(path))
