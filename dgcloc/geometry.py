@@ -147,6 +147,11 @@ def _model_params(model: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
     return names, tuple(camera.focal_length_idxs())
 
 
+# Perspective models whose radial/tangential polynomial can fold the image over (their
+# undistortion is iterative); fisheye models may legitimately see rays at 90° and beyond.
+_POLYNOMIAL_DISTORTION = frozenset({"SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"})
+
+
 @dataclass(frozen=True)
 class Camera:
     """A COLMAP camera (model name, image size, parameters) as in hloc query lists."""
@@ -176,6 +181,24 @@ class Camera:
         for i in focal_idxs:
             if self.params[i] <= 0:
                 raise ValueError(f"focal length {names[i]} must be > 0, got {self.params[i]:g}")
+        if self.model in _POLYNOMIAL_DISTORTION:
+            self._check_invertible(names)
+
+    def _check_invertible(self, names: tuple[str, ...]) -> None:
+        """The distortion must map the image's border and centre back onto themselves through
+        undistortion: parameters that do not (a radial k of 1e30) would give every keypoint a
+        meaningless bearing, and a confident wrong pose."""
+        w, h = self.width, self.height
+        pts = np.array([[x, y] for x in (0.0, w / 2, w) for y in (0.0, h / 2, h)])
+        camera = self.to_pycolmap()
+        with np.errstate(all="ignore"):
+            rays = np.asarray(camera.cam_from_img(pts), np.float64)
+            back = np.asarray(camera.img_from_cam(np.c_[rays, np.ones(len(rays))]))
+            error = float(np.max(np.abs(back - pts))) if back.shape == pts.shape else math.inf
+        if not error <= 1.0:
+            given = ", ".join(f"{n} = {v:g}" for n, v in zip(names, self.params, strict=True))
+            raise ValueError(f"the {self.model} distortion ({given}) does not map the image's "
+                             "corners back onto themselves: check the calibration")
 
     def to_tokens(self) -> list[str]:
         """``MODEL WIDTH HEIGHT p1 p2 …``, the query-list syntax (``repr`` floats round-trip

@@ -112,11 +112,24 @@ def test_camera_pixel_convention_and_distortion(rng):
         ("PINHOLE", (500, -0.0, 320, 240), "focal length fy must be > 0, got -0"),
         ("OPENCV", (-1, 500, 320, 240, 0, 0, 0, 0), "focal length fx must be > 0"),
         ("PINHOLE", (500, 500, float("inf"), 240), "non-finite camera parameter cx = inf"),
+        # a distortion that folds the image: its corners do not come back through undistortion
+        ("SIMPLE_RADIAL", (500, 320, 240, 1e30), "k = 1e\\+30\\) does not map the image's"),
+        ("SIMPLE_RADIAL", (500, 320, 240, -2.0), "does not map the image's corners back"),
+        ("OPENCV", (500, 500, 320, 240, -5, 0, 0, 0), "does not map the image's corners back"),
     ],
 )
 def test_camera_rejects_bad_intrinsics(model, params, msg):
     with pytest.raises(ValueError, match=msg):
         Camera(model, 640, 480, params)
+
+
+@pytest.mark.parametrize("model, params", [
+    ("SIMPLE_RADIAL", (500, 320, 240, 0.3)), ("SIMPLE_RADIAL", (500, 320, 240, -0.2)),
+    ("RADIAL", (500, 320, 240, -0.3, 0.1)),
+    ("OPENCV", (500, 500, 320, 240, 0.1, -0.05, 1e-3, 1e-3)),
+])
+def test_camera_accepts_real_distortions(model, params):
+    Camera(model, 640, 480, params)
 
 
 @pytest.mark.parametrize("model", [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"])

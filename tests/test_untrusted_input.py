@@ -210,6 +210,10 @@ CASES: list[Case] = [
      lambda r, t: stage_localize(r, **{"--queries": query_list(
          t, f"{QUERY} SIMPLE_PINHOLE 1919 1079 1800 959.5 539.5")}), 1,
      ("matched with another camera",)),
+    ("query camera with an absurd distortion (issue 29)",
+     lambda r, t: stage_match(r, **{"--queries": query_list(
+         t, f"{QUERY} SIMPLE_RADIAL 1919 1079 1847.53 959.5 539.5 1e30")}), 1,
+     ("does not map the image's corners back", "line 1")),
     ("query size other than the image",
      lambda r, t: stage_match(r, **{"--queries": query_list(
          t, f"{QUERY} SIMPLE_PINHOLE 1000 1079 1847.53 959.5 539.5")}), 1,
