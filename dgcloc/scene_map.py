@@ -245,9 +245,54 @@ class SceneMap:
                     n_model_observations=int(fd.attrs["n_model_observations"]),
                     provenance=provenance,
                     detector=str(fd.attrs.get("detector", "sift")),  # maps before XFeat: SIFT
-                )
+                ).check_consistent(path)
             except (KeyError, ValueError) as err:
                 raise DgclocError(f"corrupt map file ({err})", path) from None
+
+    def check_consistent(self, path: Path) -> SceneMap:
+        """Every array of a loaded map against the others: shapes, finite numbers, indices in
+        range and offsets that partition their arrays, image names that stay under the image
+        root. A map file edited by hand or cut short would otherwise give another pose, with
+        no error."""
+        from .io.text import check_image_name
+
+        n, m = len(self.point_ids), len(self.image_names)
+
+        def bad(why: str):
+            raise DgclocError(f"corrupt map file ({why})", path)
+
+        def offsets(name: str, values: np.ndarray, rows: int, total: int) -> None:
+            if values.shape != (rows + 1,) or values[0] != 0 or values[-1] != total \
+                    or np.any(np.diff(values) < 0):
+                bad(f"{name} does not partition its {total} entries into {rows} rows")
+
+        for name, array, shape in (("xyz", self.xyz, (n, 3)), ("rgb", self.rgb, (n, 3)),
+                                   ("cam_from_world_qvec", self.cam_from_world_q, (m, 4)),
+                                   ("cam_from_world_tvec", self.cam_from_world_t, (m, 3))):
+            if array.shape != shape:
+                bad(f"{name} has shape {array.shape}, expected {shape}")
+        for name, array in (("xyz", self.xyz), ("cam_from_world_qvec", self.cam_from_world_q),
+                            ("cam_from_world_tvec", self.cam_from_world_t),
+                            ("obs_align_error", self.obs_align_error)):
+            if not np.all(np.isfinite(array)):
+                bad(f"{name} holds non-finite values")
+        if np.any(np.linalg.norm(self.cam_from_world_q, axis=1) < 1e-9):
+            bad("an image pose has a zero quaternion")
+        if len(self.cameras) != m:
+            bad(f"{len(self.cameras)} cameras for {m} images")
+        offsets("track_offsets", self.track_offsets, n, len(self.track_image))
+        offsets("obs_offsets", self.obs_offsets, m, len(self.obs_point))
+        for name, index, size in (("track_image", self.track_image, m),
+                                  ("obs_point", self.obs_point, n),
+                                  ("obs_keypoint", self.obs_keypoint, np.iinfo(np.int64).max)):
+            if len(index) and (index.min() < 0 or index.max() >= size):
+                bad(f"{name} holds indices outside [0, {size})")
+        if len(self.obs_keypoint) != len(self.obs_point) or \
+                len(self.obs_align_error) != len(self.obs_point):
+            bad("the observation arrays differ in length")
+        for name in self.image_names:
+            check_image_name(name, path)
+        return self
 
 
 def load_inputs(feature_path: Path, map_path: Path | SceneMap) -> tuple[Provenance, SceneMap]:

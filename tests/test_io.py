@@ -308,3 +308,26 @@ def test_an_intact_binary_model_reads(binary_model):
     from dgcloc.io.colmap import read_model
 
     assert read_model(binary_model).num_points3D() > 0
+
+
+@pytest.mark.parametrize("edit, msg", [
+    (lambda g: _swap(g, "scores", np.zeros(2, np.float32)), "have shapes"),
+    (lambda g: _swap(g, "scores", np.array([np.nan, 1, 1], np.float32)), "non-finite scores"),
+    (lambda g: _swap(g, "point3D_id", np.array([1, -2, 3])), "integers ≥ 0"),
+    (lambda g: _swap(g, "keypoint_index", np.array([0.5, 1, 2])), "integers ≥ 0"),
+    (lambda g: g.__delitem__("scores"), "corrupt matches of 'q.jpg'"),
+])
+def test_corrupt_matches_are_refused(tmp_path, edit, msg):
+    """A matches file whose arrays disagree in length, or hold NaN scores, was accepted."""
+    path = tmp_path / "m.h5"
+    with h5py.File(path, "w") as fd:
+        write_query_matches(fd, "q.jpg", QueryMatches(np.arange(3), np.array([7, 8, 9]),
+                                                      np.ones(3, np.float32), "sift-nn", ["a"]))
+        edit(fd["q.jpg"])
+    with pytest.raises(DgclocError, match=msg):
+        read_all_matches(path)
+
+
+def _swap(group, name, value) -> None:
+    del group[name]
+    group[name] = value

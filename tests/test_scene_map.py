@@ -1,3 +1,6 @@
+import re
+
+import h5py
 import numpy as np
 import pycolmap
 import pytest
@@ -173,3 +176,32 @@ def test_covisibility_pairs_rank_as_the_dense_matrix():
         expected = {name: [m.image_names[j] for j in np.argsort(-dense[i], kind="stable")[:topk]
                            if dense[i, j] > 0] for i, name in enumerate(m.image_names)}
         assert covisibility_pairs(m, topk) == expected
+
+
+@pytest.mark.parametrize("edit, msg", [
+    (lambda fd: _replace(fd, "images/obs_offsets", fd["images/obs_offsets"][()][::-1]),
+     "obs_offsets does not partition"),
+    (lambda fd: _replace(fd, "images/names", np.array(["../../../../etc/passwd", "b", "c"],
+                                                      dtype=h5py.string_dtype())),
+     "etc/passwd"),
+    (lambda fd: _replace(fd, "images/cam_from_world_qvec",
+                         np.full_like(fd["images/cam_from_world_qvec"][()], np.nan)),
+     "cam_from_world_qvec holds non-finite values"),
+    (lambda fd: _replace(fd, "points3D/xyz", np.zeros((5, 2))), "xyz has shape (5, 2)"),
+    (lambda fd: _replace(fd, "images/obs_point", fd["images/obs_point"][()] + 10**6),
+     "obs_point holds indices outside"),
+])
+def test_a_corrupt_map_is_refused_on_load(tmp_path, edit, msg):
+    """A map.h5 edited by hand or cut short gave another pose with no error; each such edit is
+    refused when the map is loaded, in one line naming the file."""
+    path = tmp_path / "map.h5"
+    toy_map().save(path)
+    with h5py.File(path, "a") as fd:
+        edit(fd)
+    with pytest.raises(DgclocError, match=f"map.h5: .*{re.escape(msg)}"):
+        SceneMap.load(path)
+
+
+def _replace(fd, name: str, value) -> None:
+    del fd[name]
+    fd[name] = value

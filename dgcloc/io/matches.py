@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 
+from ..errors import DgclocError
 from .h5 import open_h5
 
 
@@ -38,19 +39,34 @@ def write_query_matches(fd: h5py.File, name: str, m: QueryMatches) -> None:
     grp.attrs["db_images"] = np.array(m.db_images, dtype=h5py.string_dtype())
 
 
+def _checked(path, name: str, m: QueryMatches) -> QueryMatches:
+    """A query's matches as the localize stage may use them: three 1-D arrays of one length,
+    integer indices that are not negative, finite scores."""
+    arrays = (m.keypoint_index, m.point3D_id, m.scores)
+    if any(a.ndim != 1 for a in arrays) or len({len(a) for a in arrays}) != 1:
+        raise DgclocError(f"corrupt matches of {name!r}: keypoint_index, point3D_id and scores "
+                          f"have shapes {[a.shape for a in arrays]}", path)
+    if not all(np.issubdtype(a.dtype, np.integer) for a in arrays[:2]) \
+            or (len(m) and (m.keypoint_index.min() < 0 or m.point3D_id.min() < 0)):
+        raise DgclocError(f"corrupt matches of {name!r}: indices must be integers ≥ 0", path)
+    if not np.all(np.isfinite(m.scores)):
+        raise DgclocError(f"corrupt matches of {name!r}: non-finite scores", path)
+    return m
+
+
 def read_all_matches(path) -> dict[str, QueryMatches]:
     out: dict[str, QueryMatches] = {}
     with open_h5(path, "r") as fd:
 
         def visit(name, obj):
             if isinstance(obj, h5py.Group) and "keypoint_index" in obj:
-                out[name] = QueryMatches(
-                    obj["keypoint_index"][()],
-                    obj["point3D_id"][()],
-                    obj["scores"][()],
-                    str(obj.attrs["matcher"]),
-                    [str(s) for s in obj.attrs["db_images"]],
-                )
+                try:
+                    m = QueryMatches(obj["keypoint_index"][()], obj["point3D_id"][()],
+                                     obj["scores"][()], str(obj.attrs["matcher"]),
+                                     [str(s) for s in obj.attrs["db_images"]])
+                except KeyError as err:
+                    raise DgclocError(f"corrupt matches of {name!r} ({err})", path) from None
+                out[name] = _checked(path, name, m)
 
         fd.visititems(visit)
     return out
