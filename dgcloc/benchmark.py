@@ -314,7 +314,15 @@ def main(
     ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
     for name in matcher_names:  # unknown matchers, detectors and mismatches: refused now
+        if "+" in name and name not in (matcher_options or {}):
+            raise DgclocError(f"{name}: a label with '+' names a variant whose options are given "
+                              "with it (matcher_options); adapted DGC-GNN runs are added by "
+                              "--adapt-minutes or --adapt-steps, not named")
         base, detector = label_parts(name)
+        given = dict((matcher_options or {}).get(name, {}))
+        matchers.check_options(base, given)
+        if given.get("weights") is not None and not Path(given["weights"]).is_file():
+            raise DgclocError("weights not found", Path(given["weights"]))
         extract_stage.ExtractConfig(detector=detector)
         needed = matchers.required_detector(base)
         if needed is not None and needed != detector:

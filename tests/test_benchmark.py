@@ -197,3 +197,25 @@ def test_lighterglue_settings_script_variants_and_untimed_copies(tmp_path):
     assert [p.name for p in copied.iterdir()] == ["fold0"]
     assert sorted(p.name for p in (copied / "fold0").iterdir()) == [
         "features.h5", "map-xfeat.h5", "model-xfeat", "pairs-query.txt"]
+
+
+def test_mislabelled_runs_are_refused_before_any_work(tmp_path):
+    """A label with a made-up suffix adapted nothing yet was labelled and verified as adapted;
+    weights that are not there failed after the first fold. Both are refused at once, as is
+    --adapt-lr without an adaptation budget."""
+    from typer.testing import CliRunner
+
+    from dgcloc.cli import app
+
+    with pytest.raises(DgclocError, match="dgcgnn\\+adapt5min: a label with '\\+'"):
+        benchmark.main(tmp_path, tmp_path / "out", matcher_names=["dgcgnn+adapt5min"])
+    with pytest.raises(DgclocError, match="weights not found"):
+        benchmark.main(tmp_path, tmp_path / "out", matcher_names=["dgcgnn"],
+                       matcher_options={"dgcgnn": {"weights": tmp_path / "none.pt"}})
+    with pytest.raises(DgclocError, match="--bf16|bf16 is an option of dgcgnn"):
+        benchmark.main(tmp_path, tmp_path / "out", matcher_names=["sift-nn"],
+                       matcher_options={"sift-nn": {"bf16": True}})
+    result = CliRunner().invoke(app, ["benchmark", "localization", "--output", str(tmp_path),
+                                      "--adapt-lr", "1"])
+    assert result.exit_code == 1 and "give --adapt-minutes or --adapt-steps" in result.stderr
+    assert not (tmp_path / "out").exists()

@@ -135,6 +135,9 @@ def localization(
     from .. import benchmark
     from ..adapt import AdaptConfig
 
+    if adapt_lr is not None and not (adapt_minutes or adapt_steps):
+        raise DgclocError("--adapt-lr is the adaptations' learning rate: give --adapt-minutes or "
+                          "--adapt-steps with it")
     options = {"dgcgnn": {"weights": weights}} if weights is not None else None
     md = benchmark.main(shared or layout.shared_folder(), output, scene or (), split,
                         matcher or ("sift-nn", "dgcgnn"), solver or ("opencv", "pycolmap"),
