@@ -17,7 +17,8 @@ import numpy as np
 
 from .verification import Verification
 
-FEATURES = ("log inliers", "inlier ratio", "coverage", "rival ratio", "log supporting images")
+FEATURES = ("log inliers", "inlier ratio", "coverage", "rival ratio", "log supporting images",
+            "log solvers apart")
 
 
 def features(verifications: Sequence[Verification]) -> np.ndarray:
@@ -25,7 +26,8 @@ def features(verifications: Sequence[Verification]) -> np.ndarray:
     if not verifications:
         return np.zeros((0, len(FEATURES)))
     return np.array([[np.log1p(v.num_inliers), v.inlier_ratio, v.coverage,
-                      min(v.rival_ratio, 1.0), np.log1p(v.support_images)]
+                      min(v.rival_ratio, 1.0), np.log1p(v.support_images),
+                      np.log10(np.clip(v.solver_apart, 1e-4, 1.0))]
                      for v in verifications], dtype=float)
 
 
@@ -80,7 +82,7 @@ def reliability(confidence: np.ndarray, right: np.ndarray,
 
 
 # Fitted on the validation poses of every matcher and both solvers (tune_verification.py).
-MODEL = ConfidenceModel(weights=(1.6592, 0.6616, 0.4775, -0.8257, 0.1090), bias=-5.5217)
+MODEL = ConfidenceModel(weights=(1.6592, 0.6616, 0.4775, -0.8257, 0.1090, 0.0), bias=-5.5217)
 
 
 def pose_confidence(verification: Verification | None) -> float | None:

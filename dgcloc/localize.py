@@ -34,7 +34,7 @@ from .match import point_index_by_id
 from .pnp import PnPConfig, PoseResult, confs, estimate_pose, localized
 from .provenance import Provenance, file_digest, read_h5_file, require_input
 from .scene_map import SceneMap, load_inputs
-from .verification import VerifyConfig, default_for, support_images
+from .verification import VerifyConfig, default_for, solver_apart, support_images
 from .verification import verify as verify_pose
 
 
@@ -66,6 +66,10 @@ def recorded_rule(matches_prov: Provenance, features_prov: Provenance) -> Verify
         matcher = {}
     return default_for(str(matcher.get("name", "")), "adapted_to_map" in matcher,
                        detector_of(features_prov.settings))
+
+
+# The independent estimate each pose is checked against (verification.solver_apart).
+OTHER_SOLVER = {"opencv": "pycolmap", "pycolmap": "opencv"}
 
 
 def localize_query(
@@ -107,8 +111,12 @@ def localize_query(
     rest = ~result.inlier_mask
     rival = estimate_pose(name, keypoints[rest], scene_map.xyz[points[rest]], camera,
                           replace(conf, local_optimization=False))
+    other = estimate_pose(name, keypoints, scene_map.xyz[points], camera,
+                          replace(conf, solver=OTHER_SOLVER[conf.solver]))
+    apart = solver_apart(result.cam_from_world, other.cam_from_world if other.success else None,
+                         scene_map.xyz[points[result.inlier_mask]])
     result.verification = verify_pose(keypoints, result.inlier_mask, features.image_size,
-                                      support, verify.grid, rival.num_inliers)
+                                      support, verify.grid, rival.num_inliers, apart)
     return result.verified(verify)
 
 

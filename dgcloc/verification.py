@@ -14,7 +14,13 @@ A pose is accepted only when its support looks like that of a real match set:
 * ``rival_inliers`` — the inliers of the best *other* pose: RANSAC run again on the matches
   that are not inliers of the first. A chance pose has a rival about as strong as itself (the
   outliers hold many such poses); a real one stands out. ``rival_ratio`` =
-  rival_inliers / num_inliers.
+  rival_inliers / num_inliers;
+* ``solver_apart`` — how far the other PnP solver (pycolmap's LO-RANSAC for OpenCV's, and the
+  reverse) puts the camera on the same matches, as a fraction of the median distance from the
+  camera to its inlier points. Two robust estimators that disagree say that the matches do not
+  pin the pose down: the near misses of the dense captures (5-8 % of the depth off with 60-170
+  inliers and weak rivals) are poses the two solvers put 1-6 % apart, where right poses agree
+  to 0.02 % (median).
 
 Every rule stands on a :data:`FLOOR` that all matchers share, set before any tuning, so that
 no matcher accepts a pose of a handful of inliers whose rival is as strong. Above it the
@@ -27,11 +33,12 @@ matcher that made no wrong pose there gets the floor.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from .options import COUNT, UNIT_INTERVAL, bounded, check_fields
+from .options import COUNT, UNIT_INTERVAL, Bounds, bounded, check_fields
 
 SUPPORT_MIN_POINTS = 3
 
@@ -47,6 +54,8 @@ class VerifyConfig:
     min_coverage: float = bounded(0.2, UNIT_INTERVAL, "--min-coverage")
     min_support_images: int = bounded(1, COUNT, "--min-support-images")
     max_rival_ratio: float = bounded(0.5, UNIT_INTERVAL, "--max-rival-ratio")
+    # the other solver's camera centre, as a fraction of the inlier depth (None: not tested)
+    max_solver_apart: float | None = bounded(None, Bounds(low=0), "--max-solver-apart")
     grid: int = bounded(8, COUNT)
 
     def __post_init__(self) -> None:
@@ -61,6 +70,8 @@ class VerifyConfig:
             min_coverage=max(self.min_coverage, other.min_coverage),
             min_support_images=max(self.min_support_images, other.min_support_images),
             max_rival_ratio=min(self.max_rival_ratio, other.max_rival_ratio),
+            max_solver_apart=min((v for v in (self.max_solver_apart, other.max_solver_apart)
+                                  if v is not None), default=None),
         )
 
     def loosened(self, fraction: float) -> VerifyConfig:
@@ -72,6 +83,8 @@ class VerifyConfig:
             min_inlier_ratio=self.min_inlier_ratio * (1 - fraction),
             min_coverage=self.min_coverage * (1 - fraction),
             max_rival_ratio=min(1.0, self.max_rival_ratio * (1 + fraction)),
+            max_solver_apart=None if self.max_solver_apart is None
+            else self.max_solver_apart * (1 + fraction),
         )
 
 
@@ -146,6 +159,12 @@ class Verification:
     coverage: float
     support_images: int
     rival_inliers: int = 0
+    # ∞ (None in JSON): the other solver found no pose; 0.0 in records made before the test
+    solver_apart: float | None = 0.0
+
+    def __post_init__(self) -> None:
+        if self.solver_apart is None:
+            object.__setattr__(self, "solver_apart", math.inf)
 
     @property
     def rival_ratio(self) -> float:
@@ -164,10 +183,16 @@ class Verification:
         if self.rival_ratio > conf.max_rival_ratio:
             reasons.append(f"a rival pose has {self.rival_inliers} inliers "
                            f"({self.rival_ratio:.2f} > {conf.max_rival_ratio:.2f} of this one's)")
+        if conf.max_solver_apart is not None and self.solver_apart > conf.max_solver_apart:
+            reasons.append(f"the other PnP solver puts the camera {self.solver_apart:.1%} of the "
+                           f"inlier depth away (> {conf.max_solver_apart:.1%})")
         return reasons
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """Plain JSON (no Infinity): an unmeasurable agreement is None."""
+        d = asdict(self)
+        d["solver_apart"] = d["solver_apart"] if math.isfinite(d["solver_apart"]) else None
+        return d
 
 
 def coverage(keypoints: np.ndarray, image_size: tuple[int, int], grid: int = 8) -> float:
@@ -195,7 +220,8 @@ def support_images(inlier_points: np.ndarray, track_offsets: np.ndarray,
 
 
 def verify(keypoints: np.ndarray, inlier_mask: np.ndarray, image_size: tuple[int, int],
-           num_support_images: int, grid: int = 8, rival_inliers: int = 0) -> Verification:
+           num_support_images: int, grid: int = 8, rival_inliers: int = 0,
+           solver_apart: float = 0.0) -> Verification:
     """The :class:`Verification` of a pose from its matched keypoints and inlier mask."""
     n = len(inlier_mask)
     inliers = int(np.sum(inlier_mask))
@@ -205,4 +231,18 @@ def verify(keypoints: np.ndarray, inlier_mask: np.ndarray, image_size: tuple[int
         coverage=coverage(np.asarray(keypoints)[np.asarray(inlier_mask, bool)], image_size, grid),
         support_images=num_support_images,
         rival_inliers=rival_inliers,
+        solver_apart=solver_apart,
     )
+
+
+def solver_apart(cam_from_world, other_cam_from_world, inlier_xyz: np.ndarray) -> float:
+    """The distance between two estimates' camera centres as a fraction of the median distance
+    from the first to its inlier points (∞ when the other estimate is missing)."""
+    from .geometry import camera_center
+
+    if other_cam_from_world is None or len(inlier_xyz) == 0:
+        return math.inf
+    center = camera_center(cam_from_world)
+    depth = float(np.median(np.linalg.norm(np.asarray(inlier_xyz) - center, axis=1)))
+    apart = float(np.linalg.norm(camera_center(other_cam_from_world) - center))
+    return apart / depth if depth > 0 else math.inf

@@ -123,13 +123,18 @@ def test_vectorised_acceptance_is_the_benchmarks(tune):
 
     from dgcloc.benchmark_records import accepted
 
-    queries = [pose(f"q{i}", i % 2 == 0, inliers, rival)
-               for i, (inliers, rival) in enumerate(itertools.product(
-                   (11, 12, 13, 49, 50, 51), (0, 5, 10, 20, 40)))]
+    queries = []
+    for i, (inliers, rival, apart) in enumerate(itertools.product(
+            (11, 12, 13, 49, 50, 51), (0, 5, 10, 20, 40), (0.0, 0.01, 0.03, None))):
+        q = pose(f"q{i}", i % 2 == 0, inliers, rival)
+        q.verification["solver_apart"] = apart  # None: the other solver found no pose
+        queries.append(q)
     queries.append(QueryRecord("none", False, float("inf"), 180.0, None, 0, 0.1))
     poses = tune.Poses.of([run("a", queries)])
     rules = [VerifyConfig(enabled=False), FLOOR,
-             *(FLOOR.at_least(VerifyConfig(min_inliers=n, min_coverage=c, max_rival_ratio=r))
-               for n, c, r in itertools.product((12, 50), (0.0, 0.3, 0.31), (0.2, 0.4, 0.8)))]
+             *(FLOOR.at_least(VerifyConfig(min_inliers=n, min_coverage=c, max_rival_ratio=r,
+                                           max_solver_apart=a))
+               for n, c, r, a in itertools.product((12, 50), (0.0, 0.3, 0.31), (0.2, 0.4, 0.8),
+                                                   (None, 0.01, 0.02)))]
     for rule in rules:
         assert list(poses.accepted(rule)) == [accepted(q, rule) for q in queries], rule

@@ -173,3 +173,30 @@ def test_rules_combine_and_loosen_threshold_by_threshold():
     assert (looser.min_inliers, looser.max_rival_ratio) == (32, 0.6)
     assert looser.min_coverage == pytest.approx(0.08)
     assert VerifyConfig(max_rival_ratio=0.9).loosened(0.2).max_rival_ratio == 1.0
+    agree = VerifyConfig(max_solver_apart=0.01)
+    assert strict.at_least(agree).max_solver_apart == 0.01
+    assert strict.at_least(loose).max_solver_apart is None  # not tested unless a rule asks
+    assert agree.loosened(0.2).max_solver_apart == pytest.approx(0.012)
+
+
+def test_the_two_solvers_agreement_is_measured_and_tested():
+    """The other PnP solver's camera, as a fraction of the inlier depth: a pose it contradicts
+    fails a rule that tests agreement, and one it cannot estimate counts as ∞ (None in JSON)."""
+    from dgcloc.verification import solver_apart
+
+    pose = Rigid3d(np.eye(3), np.zeros(3))
+    points = np.array([[0, 0, 10.0], [1, 0, 10.0], [0, 1, 10.0]])
+    moved = Rigid3d(np.eye(3), np.array([0.0, 0.0, -0.3]))  # its centre 0.3 further back
+    apart = solver_apart(pose, moved, points)
+    assert apart == pytest.approx(0.3 / np.median(np.linalg.norm(points, axis=1)))
+    assert solver_apart(pose, None, points) == np.inf
+    near = Verification(100, 0.5, 0.4, 3, 5, solver_apart=0.004)
+    far = Verification(100, 0.5, 0.4, 3, 5, solver_apart=0.03)
+    rule = VerifyConfig(min_inliers=12, min_coverage=0.0, max_solver_apart=0.01)
+    assert near.failures(rule) == [] and near.failures(VerifyConfig(min_inliers=12)) == []
+    assert far.failures(rule) == ["the other PnP solver puts the camera 3.0% of the inlier "
+                                  "depth away (> 1.0%)"]
+    lost = Verification(100, 0.5, 0.4, 3, 5, solver_apart=np.inf)
+    assert lost.to_dict()["solver_apart"] is None
+    assert Verification(**lost.to_dict()).solver_apart == np.inf
+    assert Verification(100, 0.5, 0.4, 3, 5).failures(rule) == []  # records before the test

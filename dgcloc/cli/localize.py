@@ -37,7 +37,10 @@ from .common import (
 def _rule_defaults(field: str) -> str:
     """``25 for sift-nn, 200 for dgcgnn``: a verification field's per-matcher defaults, read
     from verification.DEFAULTS so the help cannot drift from the rule."""
-    return ", ".join(f"{getattr(rule, field):g} for {name}"
+    def shown(value) -> str:
+        return "off" if value is None else f"{value:g}"
+
+    return ", ".join(f"{shown(getattr(rule, field))} for {name}"
                      for name, rule in VERIFY_DEFAULTS.items())
 
 
@@ -84,6 +87,9 @@ MinCoverage = _opt(float | None, "Verification: least fraction of an 8x8 image g
                    f"inlier (default: {_rule_defaults('min_coverage')}).")
 MaxRivalRatio = _opt(float | None, "Verification: largest inlier ratio of the best other pose "
                      f"to this one (default: {_rule_defaults('max_rival_ratio')}).")
+MaxSolverApart = _opt(float | None, "Verification: largest distance between this pose's camera "
+                      "and the other PnP solver's on the same matches, as a fraction of the "
+                      f"inlier depth (default: {_rule_defaults('max_solver_apart')}).")
 Units = _opt(str, "Units of the scene, for reports.")
 AdaptMinutes = _opt(float | None, "dgcgnn, whole run: first adapt the weights to the map's "
                     "database images for this many minutes (`dgcloc adapt`; cached in "
@@ -96,19 +102,19 @@ DetectorName = _opt(str | None, "Whole run or --dataset/--scene: sift | xfeat "
 STAGE_MODE_OPTIONS = frozenset({
     "workdir", "queries", "gt", "matches", "features", "map_path", "output_path", "solver",
     "method", "max_error_px", "iterations", "confidence", "seed", "verify", "min_inliers",
-    "min_coverage", "max_rival_ratio", "units"})
+    "min_coverage", "max_rival_ratio", "max_solver_apart", "units"})
 # What a benchmark scene reads: its inputs come from the dataset.
 DATASET_MODE_OPTIONS = frozenset({
     "workdir", "dataset", "scene", "root", "route", "matcher", "topk", "weights", "merge",
     "match_threshold", "bf16", "max_query_keypoints", "max_db_images", "matcher_option",
     "solver", "method", "max_error_px", "iterations", "confidence", "seed", "verify",
-    "min_inliers", "min_coverage", "max_rival_ratio", "detector"})
+    "min_inliers", "min_coverage", "max_rival_ratio", "max_solver_apart", "detector"})
 # Whole run: everything but the stage-mode inputs and the benchmark's.
 WHOLE_RUN_OPTIONS = (frozenset(DATASET_MODE_OPTIONS | STAGE_MODE_OPTIONS | {
     "images", "sfm", "holdout", "pairs_path", "adapt_minutes"})
     - {"dataset", "scene", "root", "route", "matches", "features", "map_path", "output_path"})
 PNP_OPTIONS = ("solver", "method", "max_error_px", "iterations", "confidence", "seed")
-RULE_THRESHOLDS = ("min_inliers", "min_coverage", "max_rival_ratio")
+RULE_THRESHOLDS = ("min_inliers", "min_coverage", "max_rival_ratio", "max_solver_apart")
 
 
 def localize(
@@ -147,6 +153,7 @@ def localize(
     min_inliers: MinInliers = None,
     min_coverage: MinCoverage = None,
     max_rival_ratio: MaxRivalRatio = None,
+    max_solver_apart: MaxSolverApart = None,
     units: Units = "scene units",
     adapt_minutes: AdaptMinutes = None,
     detector: DetectorName = None,
@@ -161,8 +168,9 @@ def localize(
     check_count("--topk", topk)
     thresholds = {k: ctx.params[k] for k in RULE_THRESHOLDS if ctx.params[k] is not None}
     if thresholds and not verify:
-        raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio are "
-                          "verification thresholds; they cannot be given with --no-verify")
+        raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio / "
+                          "--max-solver-apart are verification thresholds; they cannot be given "
+                          "with --no-verify")
     if dataset is not None or scene is not None:
         _benchmark_scene(ctx, thresholds)
     elif matches is not None or not (images or sfm or holdout or pairs_path or detector):

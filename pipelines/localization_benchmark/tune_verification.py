@@ -11,7 +11,8 @@ rules of their own), except that scene-adapted weights (``dgcgnn+adapt5min``, �
 
 * **no wrong pose on validation** (every estimate within (5 %, 10°)): the rule is the shared
   floor (``verification.FLOOR``), not the grid's loosest corner;
-* otherwise, among the grid's rules (every one at least as strict as the floor) that accept no
+* otherwise, among the grid's rules (inliers x coverage x rival ratio x how far apart the two
+  PnP solvers put the camera, every one at least as strict as the floor) that accept no
   wrong pose with any solver *and stay clean when every threshold moves 20 % toward loose*, the
   one with the most recall at (1 % of depth, 2°), mean over the solvers; a tie goes to the
   strictest (more inliers, then more coverage, then a smaller rival ratio). Where no clean rule
@@ -55,6 +56,8 @@ from dgcloc.verification import ADAPTED, FLOOR, Verification, VerifyConfig, rule
 MIN_INLIERS = (12, 16, 20, 25, 30, 40, 50, 60, 80, 100, 150, 200, 300)
 MIN_COVERAGE = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4)
 MAX_RIVAL_RATIO = (0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)
+# the other solver's camera, as a fraction of the inlier depth; None: not tested
+MAX_SOLVER_APART = (None, 0.05, 0.02, 0.01, 0.005)
 # A chosen rule stays clean with every threshold this much looser: 20 % first, more where
 # leave-one-scene-out still finds a false accept with it.
 MARGINS = (0.2, 0.35, 0.5)
@@ -64,8 +67,10 @@ RECALL = THRESHOLDS[0]  # (1 % of depth, 2°)
 
 def grid() -> list[VerifyConfig]:
     """Every rule of the grid, each at least as strict as the floor."""
-    return [VerifyConfig(min_inliers=i, min_coverage=c, max_rival_ratio=r).at_least(FLOOR)
-            for i, c, r in itertools.product(MIN_INLIERS, MIN_COVERAGE, MAX_RIVAL_RATIO)]
+    return [VerifyConfig(min_inliers=i, min_coverage=c, max_rival_ratio=r,
+                         max_solver_apart=a).at_least(FLOOR)
+            for i, c, r, a in itertools.product(MIN_INLIERS, MIN_COVERAGE, MAX_RIVAL_RATIO,
+                                                MAX_SOLVER_APART)]
 
 
 def group_of(label: str) -> str:
@@ -85,6 +90,7 @@ class Poses:
     coverage: np.ndarray
     support: np.ndarray
     rival_ratio: np.ndarray
+    solver_apart: np.ndarray
     right: np.ndarray  # within the precision threshold (5 %, 10°)
     recalled: np.ndarray  # within (1 %, 2°)
     seconds: np.ndarray  # the query's extraction, matching and PnP
@@ -109,6 +115,7 @@ class Poses:
             coverage=column(lambda v: v.coverage),
             support=column(lambda v: v.support_images),
             rival_ratio=column(lambda v: v.rival_ratio),
+            solver_apart=column(lambda v: v.solver_apart),
             right=np.array([within(q, PRECISION_THRESHOLD) for _, _, q in rows], bool),
             recalled=np.array([within(q, RECALL) for _, _, q in rows], bool),
             seconds=np.array([q.time_s + (q.extract_s or 0.0) for _, _, q in rows], float),
@@ -124,7 +131,9 @@ class Poses:
                 & (self.inlier_ratio >= rule.min_inlier_ratio)
                 & (self.coverage >= rule.min_coverage)
                 & (self.support >= rule.min_support_images)
-                & (self.rival_ratio <= rule.max_rival_ratio))
+                & (self.rival_ratio <= rule.max_rival_ratio)
+                & (self.solver_apart <= (np.inf if rule.max_solver_apart is None
+                                         else rule.max_solver_apart)))
 
     def wrong(self, rule: VerifyConfig, where: np.ndarray | None = None) -> int:
         keep = self.accepted(rule) & ~self.right
@@ -140,7 +149,8 @@ class Poses:
 
 
 def strictness(rule: VerifyConfig) -> tuple:
-    return rule.min_inliers, rule.min_coverage, -rule.max_rival_ratio
+    apart = np.inf if rule.max_solver_apart is None else rule.max_solver_apart
+    return rule.min_inliers, rule.min_coverage, -rule.max_rival_ratio, -apart
 
 
 def choose(poses: Poses, scenes: Sequence[str], margin: float = MARGINS[0]) -> VerifyConfig:
@@ -289,7 +299,9 @@ def main(records: Sequence[Path], evaluation: Sequence[Path] = (),
     choices = tune(runs)
     for c in choices:
         print(f"{c.group:22s} {c.rule.min_inliers:3d} inliers, coverage {c.rule.min_coverage:.2f},"
-              f" rival ≤ {c.rule.max_rival_ratio:.1f} (margin {c.margin:.0%})"
+              f" rival ≤ {c.rule.max_rival_ratio:.1f}, solvers apart ≤ "
+              f"{'–' if c.rule.max_solver_apart is None else f'{c.rule.max_solver_apart:.1%}'}"
+              f" (margin {c.margin:.0%})"
               f" | wrong (every pose) {c.wrong_every_pose:3d}"
               f" | cv false accepts {c.cv_false_accepts} | recall@1%,2° every "
               f"{c.recall_every_pose:.3f} → verified {c.recall_verified:.3f} (cv "
