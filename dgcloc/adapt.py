@@ -110,9 +110,9 @@ class AdaptRecord:
 
 
 def build_samples(images: Path, sfm: Path, cache: Path, conf: AdaptConfig,
-                  holdout: Sequence[str] = (), progress: bool = True) -> tuple[Path, int]:
+                  holdout: Sequence[str] = (), progress: bool = True) -> tuple[Path, list[str]]:
     """The db-db samples of the map (cached in ``cache``, resumable); returns the cache and the
-    number of database images they come from."""
+    database images they come from."""
     from .training.cache import build_cache
     from .training.sfm_samples import SfmSampleConfig, SfmScene, SfmSource
 
@@ -123,7 +123,8 @@ def build_samples(images: Path, sfm: Path, cache: Path, conf: AdaptConfig,
         raise DgclocError(f"no two of the map's {len(scene.views)} database images share "
                           "enough points (35 % of one's points) to make a training sample",
                           sfm)
-    return build_cache(source, cache, seed=conf.seed, progress=progress), len(scene.views)
+    return (build_cache(source, cache, seed=conf.seed, progress=progress),
+            sorted(v.name for v in scene.views))
 
 
 def run_id(images: Path, sfm: Path, conf: AdaptConfig, holdout: Sequence[str] = ()) -> str:
@@ -203,7 +204,7 @@ def main(
         console.print(f"{output} is already this adaptation ({done.steps} steps): kept")
         return done
     run_dir = workdir / f"run-{stamp[:12]}"
-    cache, n_images = build_samples(images, sfm, workdir / f"samples-{stamp[:12]}.h5", conf,
+    cache, db_images = build_samples(images, sfm, workdir / f"samples-{stamp[:12]}.h5", conf,
                                     holdout, progress)
     n_samples = len(SampleCache(cache))
     if n_samples == 0:
@@ -228,11 +229,12 @@ def main(
         torch.set_num_threads(threads)  # a library call leaves the process as it found it
     output.parent.mkdir(parents=True, exist_ok=True)
     save_matcher(trainer.model.eval(), output,
-                 adaptation={"map": model_digest(sfm), "run": stamp, "steps": trainer.step})
+                 adaptation={"map": model_digest(sfm), "run": stamp, "steps": trainer.step,
+                             "images": db_images})
     record = AdaptRecord(
         run=stamp, budget=budget_of(conf), output=str(output), start_weights=str(start),
         start_sha256=file_digest(start),
-        model=model_digest(sfm), holdout=holdout, images=n_images,
+        model=model_digest(sfm), holdout=holdout, images=len(db_images),
         samples=n_samples, batch_size=train.batch_size, steps=trainer.step,
         train_minutes=round(trainer.train_seconds / 60.0, 3),
         final_loss=summary["last_train_loss"],

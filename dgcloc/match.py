@@ -21,7 +21,7 @@ from .io.features import (
 )
 from .io.matches import QueryMatches, write_query_matches
 from .layout import TOPK
-from .log import logger
+from .log import logger, plural
 from .matchers.base import DatabaseView, Matcher, QueryView, describe_matcher
 from .options import COUNT, check_number
 from .provenance import Provenance, fingerprint, write_h5
@@ -142,6 +142,17 @@ def provenance(
     )
 
 
+def warn_if_adapted_on_queries(matcher: Matcher, queries: Mapping[str, Camera]) -> None:
+    """Weights adapted on a map that held some of the queries have seen those images: their
+    poses say nothing of how the adapted weights localize new photos."""
+    seen = sorted(set(queries) & set((getattr(matcher, "adaptation", None) or {})
+                                     .get("images", ())))
+    if seen:
+        logger.warning(f"the weights were adapted on a map that holds "
+                       f"{plural(len(seen), 'query', 'queries')} (e.g. {seen[0]}): their poses do "
+                       "not test the adapted weights on new photos; adapt with --holdout")
+
+
 def main(
     feature_path: Path,
     map_path: Path | SceneMap,
@@ -156,6 +167,7 @@ def main(
     """Match every query in ``queries`` against its top-``topk`` retrieved db images."""
     check_output(matches_path, [feature_path, None if isinstance(map_path, SceneMap) else map_path])
     matcher = matchers.create(matcher) if isinstance(matcher, str) else matcher
+    warn_if_adapted_on_queries(matcher, queries)
     features_prov, scene_map = load_inputs(feature_path, map_path)
     check_detector(matcher, features_prov.settings, feature_path)
     lists = topk_lists(retrieval, queries, scene_map, topk, pairs_source)

@@ -28,17 +28,17 @@ def maupertuis():
 
 def test_samples_never_use_held_out_images(maupertuis, tmp_path):
     images, sfm = maupertuis
-    cache, n_images = adapt.build_samples(images, sfm, tmp_path / "s.h5", RECIPE,
-                                          holdout=["01.jpg"], progress=False)
+    cache, db_images = adapt.build_samples(images, sfm, tmp_path / "s.h5", RECIPE,
+                                           holdout=["01.jpg"], progress=False)
     names = [s.name for s in read_samples(cache)]
-    assert n_images == 3 and names
+    assert db_images == ["00.jpg", "02.jpg", "03.jpg"] and names
     assert not any("01.jpg" in name for name in names)
     with pytest.raises(DgclocError, match="not registered"):
         adapt.build_samples(images, sfm, tmp_path / "t.h5", RECIPE, holdout=["nope.jpg"],
                             progress=False)
 
 
-def test_budget_resume_and_loading(maupertuis, tmp_path):
+def test_budget_resume_and_loading(maupertuis, tmp_path, caplog):
     images, sfm = maupertuis
     # A budget of 60 ms: the first step already spends it, so training stops there.
     timed = adapt.main(images, sfm, tmp_path / "timed.pt", adapt.AdaptConfig(
@@ -77,6 +77,17 @@ def test_budget_resume_and_loading(maupertuis, tmp_path):
     assert _adapted(tmp_path / "a.pt", None)
     assert not _adapted(adapt.AdaptConfig().start_weights(), None)
     assert _adapted(None, adapt_minutes=2.0)
+    # Adapted on the whole map (no --holdout): a query among its images is warned about.
+    from dgcloc.match import warn_if_adapted_on_queries
+
+    assert mark["images"] == ["00.jpg", "01.jpg", "02.jpg", "03.jpg"]
+    with caplog.at_level("WARNING", logger="dgcloc"):
+        warn_if_adapted_on_queries(matcher, {"01.jpg": None, "new.jpg": None})
+        warn_if_adapted_on_queries(matcher, {"new.jpg": None})
+        warn_if_adapted_on_queries(matchers.create("dgcgnn"), {"01.jpg": None})
+    assert [r.getMessage() for r in caplog.records] == [
+        "the weights were adapted on a map that holds 1 query (e.g. 01.jpg): their poses do not "
+        "test the adapted weights on new photos; adapt with --holdout"]
 
 
 def replace_steps(steps):

@@ -166,7 +166,9 @@ def _marks(path: str | Path) -> dict:
         return {}
     mark, detector = ckpt.get("adaptation"), ckpt.get("detector")
     if mark is not None and not (isinstance(mark, dict) and all(
-            isinstance(k, str) and isinstance(v, str | int) for k, v in mark.items())):
+            isinstance(k, str) and (isinstance(v, str | int) or (
+                k == "images" and isinstance(v, list) and all(isinstance(n, str) for n in v)))
+            for k, v in mark.items())):
         raise WeightsError("bad adaptation record", path)
     if detector is not None and not isinstance(detector, str):
         raise WeightsError("bad detector record", path)
@@ -211,7 +213,7 @@ def load_matcher(path: str | Path, device: str | torch.device = "cpu") -> DGCGNN
 
 
 def save_matcher(model: DGCGNN, path: str | Path, half: bool = False,
-                 adaptation: dict[str, str | int] | None = None,
+                 adaptation: dict[str, str | int | list[str]] | None = None,
                  detector: str | None = None) -> None:
     """Write ``model`` in dgcloc's format (loadable with ``torch.load(weights_only=True)``).
 
