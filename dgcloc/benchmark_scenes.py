@@ -50,6 +50,11 @@ SCENES: tuple[Capture, ...] = (
     Capture("alexander", "data/train/vork_alexander", "validation", "sfm",
                    "CC BY-NC-SA 4.0 (evaluation only)", "marble head in a gallery, dense",
                    single_camera=True),
+    # The second dense museum capture (119 photos, CC BY-NC-SA 4.0, evaluation only), square
+    # crops of one camera with the focal tag removed, as alexander.
+    Capture("mold_gold_cape", "data/train/vork_mold_gold_cape", "validation", "sfm",
+                   "CC BY-NC-SA 4.0 (evaluation only)", "gold cape on its support, dense",
+                   single_camera=True),
     # Not trained on by the shipped model (Apache-2.0, so a later model may train on it and
     # must then drop it from here).
     Capture("viking", "data/train/sfm_viking", "validation", "sfm", "Apache-2.0",
