@@ -29,6 +29,7 @@ from .options import (
     NON_NEGATIVE_INT,
     POSITIVE,
     UNIT_INTERVAL,
+    Bounds,
     bounded,
     check_fields,
     check_number,
@@ -41,6 +42,9 @@ class NoSamplesError(DgclocError):
     """The map has too few points per image to make a single training sample."""
 
 
+# Budgets beyond any real run (a week; ten million steps) are typos, not budgets.
+MINUTES = Bounds(low=0, high=7 * 24 * 60, low_open=True)
+STEPS = Bounds(low=1, high=10_000_000, integer=True)
 MAX_PAIRS_PER_IMAGE = 10  # the pair selection keeps at most 10 covisible partners per image
 # Not part of a run's identity (the start weights enter by content): a larger budget continues
 # the same run where it stopped.
@@ -53,8 +57,8 @@ class AdaptConfig:
 
     weights: Path | None = None  # start from these; None: the shipped weights
     # the best of 2, 5 and 10 minutes on the validation scenes (docs/model_card.md)
-    minutes: float | None = bounded(10.0, POSITIVE, "--minutes")
-    steps: int | None = bounded(None, COUNT, "--steps")  # given: the budget is in steps
+    minutes: float | None = bounded(10.0, MINUTES, "--minutes")
+    steps: int | None = bounded(None, STEPS, "--steps")  # given: the budget is in steps
     # chosen on the validation scenes (docs/model_card.md): 3e-4 beat 1e-4 by one query
     lr: float = bounded(3e-4, POSITIVE, "--lr")
     batch_size: int = bounded(8, COUNT, "--batch-size")

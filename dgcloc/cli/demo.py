@@ -32,6 +32,10 @@ def demo(
     from .. import demo as demo_module
 
     check_count("--topk", topk)
+    if weights is not None and not weights.is_file():  # said now, not after case 1
+        from ..errors import DgclocError
+
+        raise DgclocError("weights not found", weights)
     options = {"dgcgnn": {"weights": weights}} if weights is not None else None
     if weights is not None and not matcher:
         matcher = ["sift-nn", "dgcgnn"]
