@@ -186,7 +186,13 @@ def camera(draw) -> Camera:
     focal = set(reference.focal_length_idxs())
     params = [draw(st.floats(1e-3, 1e5) if i in focal else finite)
               for i in range(reference.params.size)]
-    return Camera(model, draw(st.integers(1, 10000)), draw(st.integers(1, 10000)), params)
+    width, height = draw(st.integers(1, 10000)), draw(st.integers(1, 10000))
+    try:
+        return Camera(model, width, height, params)
+    except ValueError:  # a distortion that folds the image is refused: the same without it
+        distortion = range(len(focal) + 2, len(params))
+        return Camera(model, width, height,
+                      [0.0 if i in distortion else p for i, p in enumerate(params)])
 
 
 @st.composite
