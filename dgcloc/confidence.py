@@ -82,7 +82,8 @@ def reliability(confidence: np.ndarray, right: np.ndarray,
 
 
 # Fitted on the validation poses of every matcher and both solvers (tune_verification.py).
-MODEL = ConfidenceModel(weights=(1.6592, 0.6616, 0.4775, -0.8257, 0.1090, 0.0), bias=-5.5217)
+MODEL = ConfidenceModel(weights=(0.8596, 0.3185, 0.2461, -0.4473, 0.0459, -1.4787),
+                        bias=-4.9081)
 
 
 def pose_confidence(verification: Verification | None) -> float | None:

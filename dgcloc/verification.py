@@ -94,26 +94,30 @@ class VerifyConfig:
 FLOOR = VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.8)
 
 
-# Per matcher, chosen on the localization benchmark's six validation scenes (107 queries, both
-# solvers; pipelines/localization_benchmark/tune_verification.py, docs/localization_benchmark.md
-# "Verification with a margin"): the grid rule with the most recall at (1 %, 2°) that accepts
-# no wrong pose and stays clean with every threshold 20 % looser, the margin growing to 50 %
-# where leave-one-scene-out still found a false accept. DGC-GNN's wrong poses reach 92
-# inliers with rivals of 0.35 of them, so its rule demands 200; SIFT's two wrong poses (on the
-# dense captures) have fewer than 25 inliers; LighterGlue's (every cost setting) and XFeat-NN's
-# are near misses on a dense capture (3.5-7 % of the depth, 1-4.5°) with up to 169 inliers
-# (LighterGlue's default setting; 394 for 1,024 keypoints against 10 images) and weak rivals,
-# which only a rival ratio of 0.2 (and, for XFeat-NN, 300 inliers and coverage 0.4) refuses.
-# Not re-tuned on the new scenes, raised to the floor: weights adapted to the map (their wrong
-# poses had rival ratios of 0.48 or more; docs/model_card.md "Scene adaptation") and DGC-GNN on
-# XFeat keypoints (rivals above 0.3).
+# Per matcher, chosen on the localization benchmark's seven validation scenes (both solvers;
+# pipelines/localization_benchmark/tune_verification.py, docs/localization_benchmark.md
+# "Verification with a margin"): the grid rule (inliers x coverage x rival ratio x how far
+# apart the two PnP solvers put the camera) with the most recall at (1 %, 2°) that accepts no
+# wrong pose and stays clean with every threshold 20 % looser; leave-one-scene-out finds no
+# false accept for any of them. The solvers' agreement is what refuses the dense captures'
+# near misses (5-8 % of the depth off, 60-170 inliers, weak rivals), which before it only
+# 300 inliers and a rival ratio of 0.2 refused. Not re-tuned, raised to the floor and given
+# the tuned rules' agreement threshold (2 %): weights adapted to the map (their wrong poses had
+# rival ratios of 0.48 or more; docs/model_card.md "Scene adaptation") and DGC-GNN on XFeat
+# keypoints (rivals above 0.3).
 DEFAULTS: dict[str, VerifyConfig] = {
-    "dgcgnn": VerifyConfig(min_inliers=200, min_coverage=0.3, max_rival_ratio=0.4),
-    "sift-nn": VerifyConfig(min_inliers=25, min_coverage=0.15, max_rival_ratio=0.4),
-    "lighterglue": VerifyConfig(min_inliers=50, min_coverage=0.2, max_rival_ratio=0.2),
-    "xfeat-nn": VerifyConfig(min_inliers=300, min_coverage=0.4, max_rival_ratio=0.2),
-    "dgcgnn+adapt": VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.4),
-    "dgcgnn@xfeat": VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.3),
+    "dgcgnn": VerifyConfig(min_inliers=40, min_coverage=0.1, max_rival_ratio=0.7,
+                           max_solver_apart=0.02),
+    "sift-nn": VerifyConfig(min_inliers=25, min_coverage=0.15, max_rival_ratio=0.4,
+                            max_solver_apart=0.02),
+    "lighterglue": VerifyConfig(min_inliers=50, min_coverage=0.15, max_rival_ratio=0.4,
+                                max_solver_apart=0.05),
+    "xfeat-nn": VerifyConfig(min_inliers=80, min_coverage=0.2, max_rival_ratio=0.3,
+                             max_solver_apart=0.02),
+    "dgcgnn+adapt": VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.4,
+                                 max_solver_apart=0.02),
+    "dgcgnn@xfeat": VerifyConfig(min_inliers=12, min_coverage=0.0, max_rival_ratio=0.3,
+                                 max_solver_apart=0.02),
 }
 
 

@@ -7,9 +7,9 @@ from dgcloc import confidence
 from dgcloc.verification import Verification
 
 
-def support(inliers, rival, coverage=0.4, ratio=0.5, images=5):
+def support(inliers, rival, coverage=0.4, ratio=0.5, images=5, apart=1e-3):
     return Verification(num_inliers=inliers, inlier_ratio=ratio, coverage=coverage,
-                        support_images=images, rival_inliers=rival)
+                        support_images=images, rival_inliers=rival, solver_apart=apart)
 
 
 def test_fit_recovers_a_known_logistic_model(rng):
@@ -32,9 +32,12 @@ def test_reliability_bins_by_hand():
 
 
 def test_the_shipped_model_ranks_strong_support_above_chance_support():
-    """A pose of 200 inliers with a weak rival outranks one of 5 inliers with an equal rival,
-    and one of 40 inliers whose rival is nearly as strong sits in between."""
-    strong, ambiguous, chance = support(200, 20), support(40, 36), support(5, 5, coverage=0.05)
+    """A pose of 200 inliers with a weak rival, on which the two solvers agree, outranks one of
+    5 inliers with an equal rival that the other solver puts elsewhere, and one of 40 inliers
+    whose rival is nearly as strong sits in between; disagreement alone lowers a score."""
+    strong, ambiguous = support(200, 20, apart=5e-4), support(40, 36, apart=0.01)
+    chance = support(5, 5, coverage=0.05, apart=0.5)
+    assert confidence.MODEL(support(200, 20, apart=0.05)) < confidence.MODEL(strong)
     scores = [confidence.MODEL(v) for v in (strong, ambiguous, chance)]
     assert scores[0] > scores[1] > scores[2]
     assert scores[0] > 0.8 and scores[2] < 0.3

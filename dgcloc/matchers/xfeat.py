@@ -73,11 +73,12 @@ class LighterGlueConfig:
     depth_confidence: float = bounded(0.9, Bounds(low=-1, high=1), "--depth-confidence")
     # Its attention costs 40-70 ms per image pair on two CPU cores, growing with the square
     # of the keypoints: LighterGlue matches the query's strongest keypoints against the first
-    # retrieved db images only. All 1,024 against 3 on the six validation scenes (107 queries),
-    # each setting with its own verification rule: 68 % verified within (1 %, 2°), no wrong
-    # pose accepted in the leave-one-scene-out check, against 29 % for 512 against 3, whose
-    # fewer matches the rule refuses, and 54 % for every keypoint against all 10 images
-    # (docs/localization_benchmark.md, "Verification with a margin").
+    # retrieved db images only. All 1,024 against 3 on the seven validation scenes (179
+    # queries), each setting with its own verification rule: 80 % verified within (1 %, 2°),
+    # no wrong pose accepted in the leave-one-scene-out check, against 0 % for 512 against 3,
+    # whose fewer matches the rule refuses, and 76 % (with 3 cross-validated false accepts)
+    # for every keypoint against all 10 images (docs/localization_benchmark.md,
+    # "Verification with a margin").
     max_query_keypoints: int = bounded(1024, COUNT, "--max-query-keypoints")
     max_db_images: int = bounded(3, COUNT, "--max-db-images")
 
