@@ -337,3 +337,14 @@ def test_stage_mode_verifies_with_the_rule_its_matches_file_records(tmp_path):
     assert log["verify"]["min_inliers"] == 7
     assert log["verify"]["max_rival_ratio"] == default_for("dgcgnn").max_rival_ratio
     assert "confidence" in log["queries"][0]
+
+
+def test_version_and_the_extras_name_in_help():
+    """`dgcloc --version` prints the installed version; the help names the extra to install
+    (its brackets were taken for markup: "needs pip install 'dgcloc'")."""
+    from importlib.metadata import version
+
+    result = dgcloc("--version")
+    assert result.exit_code == 0 and result.stdout.strip() == f"dgcloc {version('dgcloc')}"
+    help_text = " ".join(dgcloc("extract", "--help").stdout.split())
+    assert "'dgcloc[learned]'" in help_text.replace("│ ", "").replace(" │", "")

@@ -17,7 +17,7 @@ import signal
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -103,6 +103,22 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+def _print_version(given: bool) -> None:
+    if given:
+        from importlib.metadata import version
+
+        typer.echo(f"dgcloc {version('dgcloc')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                          help="Print dgcloc's version and exit.")] = False,
+) -> None:
+    """Descriptor-free 2D-3D matching (DGC-GNN) and visual localization on a CPU."""
+
+
 app.command()(stages.extract)
 app.command("map")(stages.map_)
 app.command()(stages.pairs)

@@ -54,7 +54,7 @@ def extract(
     overwrite: Annotated[bool, typer.Option(help="Re-extract images already in the file.")] = False,
     detector: Detector = "sift",
 ):
-    """Keypoints (SIFT, or XFeat with dgcloc[learned]) with the RGB colour at each, into an
+    """Keypoints (SIFT, or XFeat with dgcloc\\[learned]) with the RGB colour at each, into an
     hloc features.h5."""
     from .. import features
 

@@ -30,7 +30,7 @@ def train_data(
     db_per_query: Annotated[int, typer.Option(help="Database images per query.")] = 1,
     detector: Annotated[str, typer.Option(
         help="sfm: keypoints of both sides, sift | xfeat (the model is then re-triangulated "
-             "on them; dgcloc[learned]).")] = "sift",
+             "on them; dgcloc\\[learned]).")] = "sift",
     overwrite: Annotated[bool, typer.Option(help="Start the cache afresh.")] = False,
     trust_pickle: Annotated[
         bool,
