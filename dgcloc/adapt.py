@@ -34,8 +34,6 @@ from .options import (
     check_fields,
     check_number,
 )
-from .provenance import file_digest, fingerprint
-from .scene_map import model_digest
 
 
 class NoSamplesError(DgclocError):
@@ -134,6 +132,9 @@ def build_samples(images: Path, sfm: Path, cache: Path, conf: AdaptConfig,
 def run_id(images: Path, sfm: Path, conf: AdaptConfig, holdout: Sequence[str] = ()) -> str:
     """What an adaptation run is: its map, images, hold-outs, start weights and recipe (not
     its budget, so a larger budget continues the run)."""
+    from .provenance import file_digest, fingerprint
+    from .scene_map import model_digest
+
     return fingerprint(model=model_digest(sfm), images=Path(images).resolve().as_posix(),
                        holdout=sorted(holdout), start=file_digest(conf.start_weights()),
                        recipe={k: v for k, v in asdict(conf).items() if k not in NOT_IDENTITY})
@@ -193,6 +194,8 @@ def main(
     import torch
 
     from .model import save_matcher
+    from .provenance import file_digest
+    from .scene_map import model_digest
     from .training.cache_format import SampleCache
     from .training.config import TrainConfig
     from .training.trainer import Trainer

@@ -35,10 +35,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from .options import COUNT, UNIT_INTERVAL, Bounds, bounded, check_fields
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SUPPORT_MIN_POINTS = 3
 
@@ -201,6 +203,8 @@ class Verification:
 
 def coverage(keypoints: np.ndarray, image_size: tuple[int, int], grid: int = 8) -> float:
     """Fraction of a ``grid`` x ``grid`` partition of the image holding at least one point."""
+    import numpy as np  # here: `dgcloc --help` reads the rules without numpy
+
     if len(keypoints) == 0:
         return 0.0
     width, height = image_size
@@ -213,6 +217,8 @@ def support_images(inlier_points: np.ndarray, track_offsets: np.ndarray,
                    track_image: np.ndarray, db_images: np.ndarray) -> int:
     """Retrieved db images (indices ``db_images`` into the map) that see at least
     ``SUPPORT_MIN_POINTS`` of the inlier points (map point indices)."""
+    import numpy as np  # here: `dgcloc --help` reads the rules without numpy
+
     if len(inlier_points) == 0 or len(db_images) == 0:
         return 0
     starts, ends = track_offsets[inlier_points], track_offsets[inlier_points + 1]
@@ -227,6 +233,8 @@ def verify(keypoints: np.ndarray, inlier_mask: np.ndarray, image_size: tuple[int
            num_support_images: int, grid: int = 8, rival_inliers: int = 0,
            solver_apart: float = 0.0) -> Verification:
     """The :class:`Verification` of a pose from its matched keypoints and inlier mask."""
+    import numpy as np  # here: `dgcloc --help` reads the rules without numpy
+
     n = len(inlier_mask)
     inliers = int(np.sum(inlier_mask))
     return Verification(
@@ -242,6 +250,8 @@ def verify(keypoints: np.ndarray, inlier_mask: np.ndarray, image_size: tuple[int
 def solver_apart(cam_from_world, other_cam_from_world, inlier_xyz: np.ndarray) -> float:
     """The distance between two estimates' camera centres as a fraction of the median distance
     from the first to its inlier points (∞ when the other estimate is missing)."""
+    import numpy as np  # here: `dgcloc --help` reads the rules without numpy
+
     from .geometry import camera_center
 
     if other_cam_from_world is None or len(inlier_xyz) == 0:

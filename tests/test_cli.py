@@ -290,6 +290,44 @@ def test_whole_scene_run_imports_no_torch_and_writes_to_the_default_folder(data_
                                           and query["rotation_deg"] < 10), query
 
 
+def test_help_imports_only_what_it_parses():
+    """`dgcloc --help` and a command's help load the CLI and nothing it does not print: no
+    numpy, scipy, pycolmap, h5py or torch (docs/performance.md times it)."""
+    script = (
+        "import sys\n"
+        "from dgcloc.cli import main\n"
+        "for argv in (['--help'], ['localize', '--help'], ['adapt', '--help']):\n"
+        "    sys.argv = ['dgcloc', *argv]\n"
+        "    try:\n"
+        "        main()\n"
+        "    except SystemExit as stop:\n"
+        "        assert stop.code in (0, None), f'{argv}: exit {stop.code}'\n"
+        "heavy = {'numpy', 'scipy', 'pycolmap', 'h5py', 'torch', 'cv2'} & set(sys.modules)\n"
+        "assert not heavy, f'imported for help: {sorted(heavy)}'\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_help_names_values_as_users_type_them():
+    """No Python type names (<bool>, <list[str]>) in any command's help, and `localize --help`
+    groups its options by mode."""
+    import typer
+
+    group = typer.main.get_command(app)
+    commands = [[name] for name in group.commands]
+    commands += [[name, sub] for name, cmd in group.commands.items()
+                 for sub in getattr(cmd, "commands", {})]
+    for words in [[], *commands]:
+        result = dgcloc(*words, "--help")
+        assert result.exit_code == 0, (words, result.output)
+        assert "<bool>" not in result.output and "<list[" not in result.output, words
+    text = dgcloc("localize", "--help").output
+    for panel in ("Whole run on your scene", "Benchmark scene", "Stage mode", "Matching", "PnP",
+                  "Verification"):
+        assert panel in text, panel
+
+
 def test_entry_point_errors_are_one_line_with_exit_codes():
     """The installed `dgcloc` script and `python -m dgcloc.cli`: one error line, exit 1 for
     a user error, 2 for a usage error."""

@@ -17,12 +17,14 @@ import signal
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Annotated, Any
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Annotated, Any, get_args, get_origin
 
 import typer
 from rich.console import Console
 from rich.markup import escape
-from typer.core import TyperGroup
+from typer.core import TyperGroup, TyperOption
 
 from ..errors import DgclocError
 from . import benchmark, data, demo, localize, stages, train, weights
@@ -57,10 +59,39 @@ def _error(message: str) -> None:
                                soft_wrap=True, markup=True)
 
 
+# How --help names a value, as a user types it (typer's own names are Python's: <list[str]>).
+_METAVARS = {Path: "PATH", str: "TEXT", int: "INT", float: "NUMBER"}
+
+
+def _user_metavars(command: Any) -> None:
+    """Flags show no value; lists show their element (the help says "Repeatable")."""
+    # --help itself is made on first use; made now (the only context field it reads), it is a
+    # flag like the others.
+    help_option = command.get_help_option(SimpleNamespace(help_option_names=["--help"]))
+    for param in [*command.params, *([help_option] if help_option is not None else [])]:
+        if not isinstance(param, TyperOption) or param.metavar is not None:
+            continue
+        if param.is_flag:
+            param.metavar = ""
+            continue
+        annotation = getattr(param, "type_descriptor", None)
+        annotation = getattr(annotation, "annotation", None)
+        if get_origin(annotation) is list:
+            (annotation,) = get_args(annotation)
+        if annotation in _METAVARS:
+            param.metavar = _METAVARS[annotation]
+    for sub in getattr(command, "commands", {}).values():
+        _user_metavars(sub)
+
+
 class DgclocGroup(TyperGroup):
     """The ``dgcloc`` group: user errors become one line on stderr and exit code 1, usage
     errors one line naming the ``--help`` to read and exit code 2 (in standalone mode, the
     mode of the console and of ``CliRunner``)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        _user_metavars(self)
 
     def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
              complete_var: str | None = None, standalone_mode: bool = True,

@@ -3,8 +3,9 @@ file of the work directory (``--workdir``), so each stage runs from a work direc
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, get_args
 
 import typer
 from rich.console import Console
@@ -48,6 +49,14 @@ MATCHER_FLAGS = {
     "max_query_keypoints": ("max_query_keypoints", "--max-query-keypoints"),
     "max_db_images": ("max_db_images", "--max-db-images"),
 }
+
+
+def in_panel(option, panel: str):
+    """``option`` (an ``Annotated[type, typer.Option(...)]``) shown under ``panel`` in --help."""
+    kind, info = get_args(option)
+    info = copy.copy(info)
+    info.rich_help_panel = panel
+    return Annotated[kind, info]
 
 
 def matcher_options(matcher: str, params: dict) -> dict:

@@ -18,20 +18,8 @@ import typer
 from .. import layout
 from ..errors import DgclocError
 from ..verification import DEFAULTS as VERIFY_DEFAULTS
-from .common import (
-    Bf16,
-    MatcherOption,
-    MatchThreshold,
-    MaxDbImages,
-    MaxQueryKeypoints,
-    Merge,
-    Weights,
-    check_count,
-    console,
-    in_workdir,
-    matcher_options,
-    refuse_unused,
-)
+from . import common
+from .common import check_count, console, in_workdir, matcher_options, refuse_unused
 
 
 def _rule_defaults(field: str) -> str:
@@ -44,59 +32,83 @@ def _rule_defaults(field: str) -> str:
                      for name, rule in VERIFY_DEFAULTS.items())
 
 
-def _opt(kind, help_text: str, *flags: str):
-    return Annotated[kind, typer.Option(*flags, help=help_text)]
+# --help groups the options by what uses them: each mode's own inputs, then what they share.
+WHOLE_RUN = "Whole run on your scene (--images, --sfm)"
+DATASET = "Benchmark scene (--scene, --dataset)"
+STAGE = "Stage mode: PnP on a matches file (--workdir, --matches)"
+MATCHING = "Matching (whole run and benchmark scene)"
+PNP = "PnP (every mode)"
+VERIFICATION = "Verification (every mode)"
+
+
+def _opt(kind, help_text: str, *flags: str, panel: str | None = None):
+    return Annotated[kind, typer.Option(*flags, help=help_text, rich_help_panel=panel)]
+
+
+Weights = common.in_panel(common.Weights, MATCHING)
+Merge = common.in_panel(common.Merge, MATCHING)
+MatchThreshold = common.in_panel(common.MatchThreshold, MATCHING)
+Bf16 = common.in_panel(common.Bf16, MATCHING)
+MaxQueryKeypoints = common.in_panel(common.MaxQueryKeypoints, MATCHING)
+MaxDbImages = common.in_panel(common.MaxDbImages, MATCHING)
+MatcherOption = common.in_panel(common.MatcherOption, MATCHING)
 
 
 Workdir = _opt(Path | None, "Folder for outputs; default place of every file (default with "
                "--scene: outputs/<dataset>/<scene>). Given alone, its newest matches-*.h5 is "
                "localized.")
 Dataset = _opt(str | None, "Benchmark dataset: 7scenes | cambridge (default: the one with "
-               "--scene).")
-SceneName = _opt(str | None, "Benchmark scene (e.g. chess, KingsCollege), or 'all' of --dataset.")
+               "--scene).", panel=DATASET)
+SceneName = _opt(str | None, "Benchmark scene (e.g. chess, KingsCollege), or 'all' of --dataset.",
+                 panel=DATASET)
 Root = _opt(Path | None, "Dataset root (see docs/datasets.md; default: $DGCLOC_DATA/<dataset>, "
-            "else datasets/<dataset>).")
-Route = _opt(str, "7Scenes: 'sfm' (Sattler's model) or 'depth' (GoMatch's).")
-Images = _opt(Path | None, "Image root (whole run).")
-Sfm = _opt(Path | None, "COLMAP model (whole run).")
+            "else datasets/<dataset>).", panel=DATASET)
+Route = _opt(str, "7Scenes: 'sfm' (Sattler's model) or 'depth' (GoMatch's).", panel=DATASET)
+Images = _opt(Path | None, "Image root (whole run).", panel=WHOLE_RUN)
+Sfm = _opt(Path | None, "COLMAP model (whole run).", panel=WHOLE_RUN)
 Queries = _opt(Path | None, "Query list with intrinsics (stage mode default: the cameras the "
-               "matches file was made with).")
-Holdout = _opt(list[str] | None, "Hold this model image out as a query. Repeatable.")
-Pairs = _opt(Path | None, "Given pair file.", "--pairs")
+               "matches file was made with).", panel=STAGE)
+Holdout = _opt(list[str] | None, "Hold this model image out as a query. Repeatable.",
+               panel=WHOLE_RUN)
+Pairs = _opt(Path | None, "Given pair file.", "--pairs", panel=WHOLE_RUN)
 Gt = _opt(Path | None, "Ground-truth poses (hloc format).")
 Matches = _opt(Path | None, "Stage mode: only run PnP on this matches file (default: the newest "
-               "matches-*.h5 in --workdir).")
-Features = _opt(Path | None, "features.h5 (stage mode; default: in --workdir).")
-MapPath = _opt(Path | None, "map.h5 (stage mode; default: in --workdir).", "--map")
+               "matches-*.h5 in --workdir).", panel=STAGE)
+Features = _opt(Path | None, "features.h5 (stage mode; default: in --workdir).", panel=STAGE)
+MapPath = _opt(Path | None, "map.h5 (stage mode; default: in --workdir).", "--map", panel=STAGE)
 Output = _opt(Path | None, "Stage mode: poses file to write (default: poses-<matcher>.txt in "
-              "--workdir, named after the matches file); its log goes beside it.", "--output")
-MatcherName = _opt(str, "Matcher name (see `dgcloc matchers`).")
-Topk = _opt(int | None, "Database images per query (default: 10, or the dataset protocol's).")
-Solver = _opt(str | None, "opencv | pycolmap (default: opencv).")
-Method = _opt(str | None, "ap3p | p3p (opencv) (default: ap3p).")
+              "--workdir, named after the matches file); its log goes beside it.", "--output",
+              panel=STAGE)
+MatcherName = _opt(str, "Matcher name (see `dgcloc matchers`).", panel=MATCHING)
+Topk = _opt(int | None, "Database images per query (default: 10, or the dataset protocol's).",
+            panel=MATCHING)
+Solver = _opt(str | None, "opencv | pycolmap (default: opencv).", panel=PNP)
+Method = _opt(str | None, "ap3p | p3p (opencv) (default: ap3p).", panel=PNP)
 MaxErrorPx = _opt(float | None, "RANSAC threshold in pixels, divided by the focal length "
-                  "(default: 12).")
-Iterations = _opt(int | None, "RANSAC iterations (default: 10000).")
-Confidence = _opt(float | None, "RANSAC confidence, in (0, 1) (default: 0.9999).")
-Seed = _opt(int | None, "RANSAC seed (default: 0).")
+                  "(default: 12).", panel=PNP)
+Iterations = _opt(int | None, "RANSAC iterations (default: 10000).", panel=PNP)
+Confidence = _opt(float | None, "RANSAC confidence, in (0, 1) (default: 0.9999).", panel=PNP)
+Seed = _opt(int | None, "RANSAC seed (default: 0).", panel=PNP)
 Verify = _opt(bool, "Reject poses with weak support (docs/localization_benchmark.md); "
-              "--no-verify writes every estimated pose, hloc-style.")
+              "--no-verify writes every estimated pose, hloc-style.", panel=VERIFICATION)
 MinInliers = _opt(int | None, "Verification: fewest PnP inliers "
-                  f"(default: {_rule_defaults('min_inliers')}).")
+                  f"(default: {_rule_defaults('min_inliers')}).", panel=VERIFICATION)
 MinCoverage = _opt(float | None, "Verification: least fraction of an 8x8 image grid holding an "
-                   f"inlier (default: {_rule_defaults('min_coverage')}).")
+                   f"inlier (default: {_rule_defaults('min_coverage')}).", panel=VERIFICATION)
 MaxRivalRatio = _opt(float | None, "Verification: largest inlier ratio of the best other pose "
-                     f"to this one (default: {_rule_defaults('max_rival_ratio')}).")
+                     f"to this one (default: {_rule_defaults('max_rival_ratio')}).",
+                     panel=VERIFICATION)
 MaxSolverApart = _opt(float | None, "Verification: largest distance between this pose's camera "
                       "and the other PnP solver's on the same matches, as a fraction of the "
-                      f"inlier depth (default: {_rule_defaults('max_solver_apart')}).")
+                      f"inlier depth (default: {_rule_defaults('max_solver_apart')}).",
+                      panel=VERIFICATION)
 Units = _opt(str, "Units of the scene, for reports.")
 AdaptMinutes = _opt(float | None, "dgcgnn, whole run: first adapt the weights to the map's "
                     "database images for this many minutes (`dgcloc adapt`; cached in "
-                    "--workdir).")
+                    "--workdir).", panel=MATCHING)
 DetectorName = _opt(str | None, "Whole run or --dataset/--scene: sift | xfeat "
                     "(dgcloc\\[learned]); default: the matcher's (xfeat for lighterglue and "
-                    "xfeat-nn), else sift.")
+                    "xfeat-nn), else sift.", panel=MATCHING)
 
 # What stage mode (PnP on a matches file) reads; any other option given is refused.
 STAGE_MODE_OPTIONS = frozenset({
@@ -120,15 +132,15 @@ RULE_THRESHOLDS = ("min_inliers", "min_coverage", "max_rival_ratio", "max_solver
 def localize(
     ctx: typer.Context,
     workdir: Workdir = None,
+    images: Images = None,
+    sfm: Sfm = None,
+    holdout: Holdout = None,
+    pairs_path: Pairs = None,
     dataset: Dataset = None,
     scene: SceneName = None,
     root: Root = None,
     route: Route = "sfm",
-    images: Images = None,
-    sfm: Sfm = None,
     queries: Queries = None,
-    holdout: Holdout = None,
-    pairs_path: Pairs = None,
     gt: Gt = None,
     matches: Matches = None,
     features: Features = None,
