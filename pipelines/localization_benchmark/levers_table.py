@@ -1,0 +1,103 @@
+"""The table of DGC-GNN's levers (docs/localization_benchmark.md): one row per benchmark label,
+on the validation scenes only, with both solvers.
+
+    python pipelines/localization_benchmark/levers_table.py \
+        outputs/dgcgnn-levers-val/records.json outputs/dgcgnn-levers-val-guided/records.json
+
+Per label and solver: recall of every pose at (1 % of depth, 2°) and (5 %, 10°); recall at
+(1 %, 2°) of the poses that verification accepts, each scene scored with the rule chosen
+without it (``tune_verification.leave_one_scene_out``: the label's own rule, so a setting is
+not judged by a rule tuned on another's poses); the wrong poses those held-out rules accept;
+and the mean seconds per query (matching, PnP and verification; extraction and adaptation
+apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dgcloc.benchmark_records import THRESHOLDS, RunRecord, within
+
+sys.path.insert(0, str(Path(__file__).parent))  # the sibling script, run from anywhere
+from tune_verification import MARGINS, Poses, choose, group_of, validation_runs  # noqa: E402
+
+SOLVERS = ("opencv", "pycolmap")
+
+
+@dataclass(frozen=True)
+class LeverRow:
+    label: str
+    solver: str
+    queries: int
+    recall_every: tuple[float, float]  # at THRESHOLDS[0] and THRESHOLDS[1]
+    recall_verified: float  # at THRESHOLDS[0], held-out rules
+    wrong_accepted: int  # by the held-out rules
+    seconds_per_query: float
+
+
+def held_out_accepted(poses: Poses, margin: float = MARGINS[0]) -> np.ndarray:
+    """Per query, whether the rule chosen on the other validation scenes accepts it."""
+    scenes = sorted(set(poses.scene))
+    accepted = np.zeros(len(poses.scene), bool)
+    for held in scenes:
+        here = poses.scene == held
+        accepted |= here & poses.accepted(choose(poses, [s for s in scenes if s != held], margin))
+    return accepted
+
+
+def lever_rows(runs: Sequence[RunRecord]) -> list[LeverRow]:
+    rows = []
+    for label in sorted({group_of(r.matcher) for r in runs}):
+        group = [r for r in runs if group_of(r.matcher) == label]
+        poses = Poses.of(group)
+        # the smallest margin whose held-out rules accept no wrong pose, as tune() picks it
+        for margin in MARGINS:
+            accepted = held_out_accepted(poses, margin)
+            if not np.any(accepted & ~poses.right):
+                break
+        times = np.array([q.time_s for r in group for q in r.queries], float)
+        loose = np.array([within(q, THRESHOLDS[1]) for r in group for q in r.queries], bool)
+        for solver in SOLVERS:
+            at = poses.solver == solver
+            if not np.any(at):
+                continue
+            rows.append(LeverRow(
+                label, solver, int(at.sum()),
+                (float(poses.recalled[at].mean()), float(loose[at].mean())),
+                float((accepted & poses.recalled)[at].mean()),
+                int((accepted & ~poses.right)[at].sum()), float(times[at].mean())))
+    return rows
+
+
+def markdown(rows: Sequence[LeverRow]) -> str:
+    (t1, r1), (t5, r5) = THRESHOLDS[0], THRESHOLDS[1]
+    lines = [f"| label | solver | queries | every pose ({t1:.0%}, {r1:g}°) | every pose "
+             f"({t5:.0%}, {r5:g}°) | verified ({t1:.0%}, {r1:g}°), held-out rule | wrong "
+             "accepted | s / query |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.label} | {r.solver} | {r.queries} | {r.recall_every[0]:.1%} | "
+                     f"{r.recall_every[1]:.1%} | {r.recall_verified:.1%} | {r.wrong_accepted} | "
+                     f"{r.seconds_per_query:.2f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("records", type=Path, nargs="+", help="benchmark records.json files")
+    parser.add_argument("--label", action="append", default=[], help="only these labels")
+    args = parser.parse_args()
+    runs = validation_runs(args.records)
+    if args.label:
+        runs = [r for r in runs if group_of(r.matcher) in args.label]
+    print(f"validation scenes: {', '.join(sorted({r.scene for r in runs}))}")
+    print(markdown(lever_rows(runs)))
+
+
+if __name__ == "__main__":
+    main()
