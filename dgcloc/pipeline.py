@@ -41,7 +41,13 @@ from .localize import localize_all, write_pose_outputs
 from .log import logger, plural
 from .options import COUNT, POSITIVE, bounded, check_fields
 from .pnp import PnPConfig, PoseResult, configure
-from .provenance import Provenance, existing_fingerprint, file_digest, fingerprint
+from .provenance import (
+    Provenance,
+    existing_fingerprint,
+    file_digest,
+    fingerprint,
+    read_h5_file,
+)
 from .report import JSON_NAME, print_report, write_report
 from .scene_map import SceneMap
 from .verification import VerifyConfig, default_for
@@ -312,6 +318,7 @@ def run_scene(
     conf = conf or RunConfig()
     console = console or Console()
     workdir = Path(workdir)
+    refuse_other_run(workdir, conf)
     timings: dict[str, float] = {}
     query_cams = scene.queries
     stage = prepare_stages(scene, workdir, conf.detector, conf.max_keypoints, conf.topk,
@@ -359,6 +366,33 @@ def run_scene(
                   "timings": timings, "extra": extra, "notes": list(scene.notes)}
         write_text_atomic(report_path, json.dumps(record, indent=2))
     return RunOutputs(workdir, poses_path, log_path, report_path, results, timings)
+
+
+def refuse_other_run(workdir: Path, conf: RunConfig) -> None:
+    """A whole run's fixed-name outputs (``poses.txt``, ``report.json``, ``features.h5``) are
+    one run's: a run of another matcher or detector in the same work directory is refused
+    before any work, rather than replacing them (stage commands name theirs by matcher)."""
+    this = f"{conf.matcher} on {conf.detector} keypoints"
+    report = workdir / JSON_NAME
+    if report.is_file():
+        try:
+            extra = json.loads(report.read_text()).get("extra", {})
+        except (OSError, ValueError, AttributeError):
+            extra = {}
+        held = (extra.get("matcher"), extra.get("detector", "sift"))
+        if held[0] is not None and held != (conf.matcher, conf.detector):
+            raise DgclocError(f"holds the whole run of {held[0]} on {held[1]} keypoints "
+                              f"({layout.POSES}, {JSON_NAME}); a run of {this} needs another "
+                              "--workdir, or remove that run's files", workdir)
+    features = workdir / layout.FEATURES
+    if features.is_file():
+        try:
+            detector = extract_stage.detector_of(read_h5_file(features, "extract").settings)
+        except DgclocError:
+            return  # not a features file we wrote: the extract stage refuses or rebuilds it
+        if detector != conf.detector:
+            raise DgclocError(f"holds {detector} keypoints; a run of {this} would replace them: "
+                              "give another --workdir, or remove it", features)
 
 
 def adapted_weights(scene: Scene, workdir: Path, map_fingerprint: str, minutes: float,
@@ -517,6 +551,7 @@ def run_facts(smap: SceneMap, map_path: Path | None, results, conf: RunConfig) -
     info = smap.info(map_path if map_path is not None and map_path.exists() else None)
     return {
         "matcher": conf.matcher,
+        "detector": conf.detector,
         "topk": conf.topk,
         "pnp": asdict(conf.pnp),
         "n_queries": len(results),
