@@ -88,9 +88,13 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 MAX_MEGAPIXELS = 64
 
 
-def _declared_pixels(data: bytes) -> int | None:
-    """The pixel count an image file's header declares, read without decoding it; None when
-    the header is not one Pillow reads (OpenCV then decodes or refuses it)."""
+# OpenCV's image warps (SIFT's pyramid) index pixels with 16-bit integers.
+MAX_SIDE = 32766
+
+
+def _declared_size(data: bytes) -> tuple[int, int] | None:
+    """The (width, height) an image file's header declares, read without decoding it; None
+    when the header is not one Pillow reads (OpenCV then decodes or refuses it)."""
     import io
     import re
     import warnings
@@ -101,12 +105,27 @@ def _declared_pixels(data: bytes) -> int | None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             with Image.open(io.BytesIO(data)) as image:
-                return image.size[0] * image.size[1]
+                return image.size
     except Image.DecompressionBombError as err:  # Pillow says the size it refused
         found = re.search(r"\((\d+) pixels\)", str(err))
-        return int(found.group(1)) if found else Image.MAX_IMAGE_PIXELS * 2 + 1
+        pixels = int(found.group(1)) if found else Image.MAX_IMAGE_PIXELS * 2 + 1
+        return pixels, 1
     except Exception:  # not an image Pillow knows: OpenCV's decoder has the last word
         return None
+
+
+def _size_problem(size: tuple[int, int] | None) -> str | None:
+    if size is None:
+        return None
+    width, height = size
+    if width * height > MAX_MEGAPIXELS * 1e6:
+        return (f"the image is {width * height / 1e6:.0f} megapixels, more than the "
+                f"{MAX_MEGAPIXELS} dgcloc decodes (features are extracted at full resolution): "
+                "downscale it")
+    if max(width, height) > MAX_SIDE:
+        return (f"the image is {width} x {height} px; OpenCV's SIFT takes sides up to "
+                f"{MAX_SIDE} px: downscale it")
+    return None
 
 
 def _truncation(data: bytes) -> str | None:
@@ -144,14 +163,15 @@ def read_image_rgb(path: Path) -> np.ndarray:
     problem = _truncation(data)
     if problem is not None:
         raise DgclocError(f"truncated image: {problem}", path)
-    pixels = _declared_pixels(data)
-    if pixels is not None and pixels > MAX_MEGAPIXELS * 1e6:
-        raise DgclocError(f"the image is {pixels / 1e6:.0f} megapixels, more than the "
-                          f"{MAX_MEGAPIXELS} dgcloc decodes (features are extracted at full "
-                          "resolution): downscale it", path)
+    problem = _size_problem(_declared_size(data))
+    if problem is not None:
+        raise DgclocError(problem, path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if image is None or image.size == 0:
         raise DgclocError("cannot read image (empty, truncated or not an image)", path)
+    problem = _size_problem((image.shape[1], image.shape[0]))  # a format Pillow did not read
+    if problem is not None:
+        raise DgclocError(problem, path)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 

@@ -147,6 +147,10 @@ def _model_params(model: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
     return names, tuple(camera.focal_length_idxs())
 
 
+# Focal length in units of the image's longer side: beyond a 170° fisheye (~0.09) and a
+# 2,000 mm lens on a full-frame sensor (~56); outside it a calibration is a typo.
+FOCAL_PER_SIDE = (0.01, 100.0)
+
 # Perspective models whose radial/tangential polynomial can fold the image over (their
 # undistortion is iterative); fisheye models may legitimately see rays at 90° and beyond.
 _POLYNOMIAL_DISTORTION = frozenset({"SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"})
@@ -181,6 +185,17 @@ class Camera:
         for i in focal_idxs:
             if self.params[i] <= 0:
                 raise ValueError(f"focal length {names[i]} must be > 0, got {self.params[i]:g}")
+        side = max(self.width, self.height)
+        for i in focal_idxs:
+            if not FOCAL_PER_SIDE[0] <= self.params[i] / side <= FOCAL_PER_SIDE[1]:
+                raise ValueError(
+                    f"focal length {names[i]} = {self.params[i]:g} px is implausible for a "
+                    f"{self.width}x{self.height} image (expected {FOCAL_PER_SIDE[0]:g} to "
+                    f"{FOCAL_PER_SIDE[1]:g} times its longer side): check the calibration")
+        for axis, size in (("cx", self.width), ("cy", self.height)):
+            if axis in names and not 0 <= self.params[names.index(axis)] <= size:
+                raise ValueError(f"principal point {axis} = {self.params[names.index(axis)]:g} "
+                                 f"lies outside the {self.width}x{self.height} image")
         if self.model in _POLYNOMIAL_DISTORTION:
             self._check_invertible(names)
 

@@ -134,18 +134,35 @@ def test_camera_accepts_real_distortions(model, params):
 
 @pytest.mark.parametrize("model", [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"])
 def test_camera_focal_lengths_come_from_pycolmap(model):
-    """Every model's focal lengths (and only those) must be positive."""
+    """Every model's focal lengths must be positive and its principal point inside the image;
+    its other parameters may change sign."""
     reference = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.__members__[model],
                                                      500.0, 640, 480)
     params = list(reference.params)
+    names = [n.strip() for n in reference.params_info.split(",")]
     Camera(model, 640, 480, params)
     for i in range(len(params)):
         changed = [-p if j == i else p for j, p in enumerate(params)]
         if i in reference.focal_length_idxs():
             with pytest.raises(ValueError, match="focal length"):
                 Camera(model, 640, 480, changed)
+        elif names[i] in ("cx", "cy"):
+            with pytest.raises(ValueError, match="principal point"):
+                Camera(model, 640, 480, changed)
         else:
             Camera(model, 640, 480, changed)
+
+
+@pytest.mark.parametrize("params, message", [
+    ((1e-3, 320, 240), "focal length f = 0.001 px is implausible"),
+    ((1e9, 320, 240), "implausible for a 640x480 image"),
+    ((500, 700, 240), "principal point cx = 700 lies outside"),
+    ((500, 320, -1), "principal point cy = -1 lies outside"),
+])
+def test_camera_refuses_implausible_calibrations(params, message):
+    with pytest.raises(ValueError, match=message):
+        Camera("SIMPLE_PINHOLE", 640, 480, params)
+    Camera("SIMPLE_PINHOLE", 640, 480, (100, 0, 480))  # wide, principal point on the border
 
 
 @pytest.mark.parametrize("size", [(0, 480), (640, -1), (10**20, 480)])

@@ -184,9 +184,13 @@ def camera(draw) -> Camera:
     reference = pycolmap.Camera.create_from_model_id(
         1, pycolmap.CameraModelId.__members__[model], 1.0, 1, 1)
     focal = set(reference.focal_length_idxs())
-    params = [draw(st.floats(1e-3, 1e5) if i in focal else finite)
-              for i in range(reference.params.size)]
+    names = [n.strip() for n in reference.params_info.split(",")]
     width, height = draw(st.integers(1, 10000)), draw(st.integers(1, 10000))
+    side = max(width, height)
+    bounds = {"cx": (0, width), "cy": (0, height)}  # the principal point lies in the image
+    params = [draw(st.floats(0.01 * side, 100 * side) if i in focal
+                   else st.floats(*bounds[n]) if n in bounds else finite)
+              for i, n in enumerate(names)]
     try:
         return Camera(model, width, height, params)
     except ValueError:  # a distortion that folds the image is refused: the same without it

@@ -138,6 +138,36 @@ def stage_match(r: Run, **given) -> list:
     return ["match", *[v for kv in args.items() for v in kv]]
 
 
+def edited(r: Run, tmp: Path, name: str, key: str, change: Callable) -> Path:
+    """A copy of the good run's stage file ``name`` with dataset ``key`` replaced by
+    ``change(its data)``."""
+    import h5py
+
+    path = tmp / name
+    shutil.copy(r.good / name, path)
+    with h5py.File(path, "r+") as fd:
+        data = fd[key][()]
+        del fd[key]
+        fd[key] = change(data)
+    return path
+
+
+def model_with(r: Run, tmp: Path, name: str, change: Callable[[bytes], bytes],
+               binary: bool = True) -> list:
+    """``dgcloc map`` on a copy of the model (binary or text) with file ``name`` changed."""
+    import pycolmap
+
+    model = tmp / "model"
+    if binary:
+        model.mkdir()
+        pycolmap.Reconstruction(str(r.model)).write_binary(str(model))
+    else:
+        shutil.copytree(r.model, model)
+    (model / name).write_bytes(change((model / name).read_bytes()))
+    return ["map", "--sfm", model, "--features", r.good / "features.h5", "--output",
+            tmp / "m.h5"]
+
+
 def fifo(path: Path) -> Path:
     os.mkfifo(path)
     return path
@@ -214,6 +244,14 @@ CASES: list[Case] = [
      lambda r, t: stage_match(r, **{"--queries": query_list(
          t, f"{QUERY} SIMPLE_RADIAL 1919 1079 1847.53 959.5 539.5 1e30")}), 1,
      ("does not map the image's corners back", "line 1")),
+    ("query camera with a principal point outside the image",
+     lambda r, t: stage_match(r, **{"--queries": query_list(
+         t, f"{QUERY} SIMPLE_PINHOLE 1919 1079 1847.53 5000 539.5")}), 1,
+     ("principal point cx = 5000 lies outside", "line 1")),
+    ("query camera with a focal length of 1e12",
+     lambda r, t: stage_match(r, **{"--queries": query_list(
+         t, f"{QUERY} SIMPLE_PINHOLE 1919 1079 1e12 959.5 539.5")}), 1,
+     ("is implausible for a 1919x1079 image", "line 1")),
     ("query size other than the image",
      lambda r, t: stage_match(r, **{"--queries": query_list(
          t, f"{QUERY} SIMPLE_PINHOLE 1000 1079 1847.53 959.5 539.5")}), 1,
@@ -368,6 +406,53 @@ CASES: list[Case] = [
     ("a whole run of another matcher in a run's workdir",
      lambda r, t: whole(r, "--matcher", "xfeat-nn"), 1,
      ("holds the whole run of sift-nn on sift keypoints", "needs another --workdir")),
+    # --- corrupt or foreign stage files and models: one line naming the file (issue 29)
+    ("features keypoints of shape (N, 3)",
+     lambda r, t: stage_localize(r, **{"--features": edited(
+         r, t, "features.h5", f"{QUERY}/keypoints", lambda a: np.c_[a, a[:, 0]])}), 1,
+     ("corrupt features of '01.jpg'", "keypoints", "(N, 2)")),
+    ("features keypoints of strings",
+     lambda r, t: stage_localize(r, **{"--features": edited(
+         r, t, "features.h5", f"{QUERY}/keypoints", lambda a: np.array([b"x"] * len(a)))}), 1,
+     ("corrupt features of '01.jpg'", "keypoints")),
+    ("map point indices out of range",
+     lambda r, t: stage_localize(r, **{"--map": edited(
+         r, t, "map.h5", "images/obs_point", lambda a: a + 10**6)}), 1,
+     ("corrupt map file", "obs_point holds indices outside")),
+    ("map with a NaN quaternion",
+     lambda r, t: stage_localize(r, **{"--map": edited(
+         r, t, "map.h5", "images/cam_from_world_qvec", lambda a: a * np.nan)}), 1,
+     ("corrupt map file", "non-finite")),
+    ("map xyz of shape (N, 2)",
+     lambda r, t: stage_localize(r, **{"--map": edited(
+         r, t, "map.h5", "points3D/xyz", lambda a: a[:, :2])}), 1,
+     ("corrupt map file", "expected")),
+    ("map observation offsets corrupted",
+     lambda r, t: stage_localize(r, **{"--map": edited(
+         r, t, "map.h5", "images/obs_offsets", lambda a: a[::-1].copy())}), 1,
+     ("corrupt map file", "obs_offsets")),
+    ("map image name leaving the image root",
+     lambda r, t: stage_localize(r, **{"--map": edited(
+         r, t, "map.h5", "images/names",
+         lambda a: np.array([b"../../../../etc/passwd", *a[1:]], dtype=object))}), 1,
+     ("points outside the image folder",)),
+    ("matches of mismatched lengths",
+     lambda r, t: stage_localize(r, **{"--matches": edited(
+         r, t, "matches-sift-nn.h5", f"{QUERY}/scores", lambda a: a[:-3])}), 1,
+     ("corrupt matches of '01.jpg'", "shapes")),
+    ("matches with NaN scores",
+     lambda r, t: stage_localize(r, **{"--matches": edited(
+         r, t, "matches-sift-nn.h5", f"{QUERY}/scores", lambda a: a * np.nan)}), 1,
+     ("corrupt matches of '01.jpg'", "non-finite")),
+    ("cameras.bin 7 bytes short",
+     lambda r, t: model_with(r, t, "cameras.bin", lambda b: b[:-7]), 1,
+     ("truncated or not a COLMAP cameras.bin",)),
+    ("truncated images.bin",
+     lambda r, t: model_with(r, t, "images.bin", lambda b: b[:-100]), 1,
+     ("truncated or not a COLMAP images.bin",)),
+    ("truncated points3D.txt",
+     lambda r, t: model_with(r, t, "points3D.txt", lambda b: b[:-200], binary=False), 1,
+     ("cannot read COLMAP model",)),
     ("map --output without features",
      lambda r, t: ["map", "--sfm", r.model, "--output", t / "map.h5"], 1,
      ("give --features or --workdir",)),
@@ -488,25 +573,38 @@ def test_stage_mode_names_outputs_after_the_matcher(run, tmp_path):
     assert proc.returncode == 0, proc.stderr
 
 
-@pytest.mark.slow
-def test_ctrl_c_prints_one_line(tmp_path):
-    """Ctrl-C in the middle of a stage (its temporary output exists): one line, exit 130, and
-    no output file (writes are atomic)."""
-    from dgcloc.demo import DEMO_IMAGES as images
-
-    output = tmp_path / "features.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "dgcloc.cli", "extract", "--images",
-                             str(images), "--output", str(output)],
+def _interrupt_when(argv: list[str], ready: Callable[[], bool]) -> tuple[int, str]:
+    """Run ``dgcloc argv``, send Ctrl-C once ``ready()`` holds: (exit code, stderr)."""
+    proc = subprocess.Popen([sys.executable, "-m", "dgcloc.cli", *map(str, argv)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while not list(tmp_path.glob(".features.h5.*.tmp")) and time.monotonic() < deadline:
+    while not ready() and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130
-    lines = message_lines(subprocess.CompletedProcess([], 130, "", err))
-    assert len(lines) == 1 and lines[0].startswith("interrupted"), err
-    assert not output.exists()
+    return proc.returncode, err
+
+
+@pytest.mark.slow
+def test_ctrl_c_prints_one_line(tmp_path):
+    """Ctrl-C in the middle of a stage (its temporary output exists) and of an adaptation (its
+    training samples are built): one line, exit 130, and no output file (writes are atomic)."""
+    from dgcloc.demo import DEMO_IMAGES as images
+
+    data = shared_path("data", "real", "maupertuis_colmap_kapture")
+    runs = [
+        (["extract", "--images", images, "--output", tmp_path / "features.h5"],
+         lambda: bool(list(tmp_path.glob(".features.h5.*.tmp"))), tmp_path / "features.h5"),
+        (["adapt", "--images", data / "images", "--sfm", data / "reconstruction", "--output",
+          tmp_path / "w.pt", "--steps", 500, "--threads", 1],
+         lambda: bool(list(tmp_path.glob("w_adapt/samples-*.h5"))), tmp_path / "w.pt"),
+    ]
+    for argv, ready, output in runs:
+        code, err = _interrupt_when(argv, ready)
+        assert code == 130, (argv[0], err)
+        lines = message_lines(subprocess.CompletedProcess([], 130, "", err))
+        assert len(lines) == 1 and lines[0].startswith("interrupted"), err
+        assert not output.exists(), argv[0]
 
 
 @pytest.mark.slow
@@ -573,3 +671,112 @@ def test_benchmark_notes_reach_the_report(run, tmp_path):
     assert "model triangulated by dgcloc, not comparable to hloc" in report["notes"]
     assert protocol.notes in report["notes"]
     assert "model triangulated by dgcloc" in (tmp_path / "w" / "report.md").read_text()
+
+
+MEMORY_CAP = 2 << 30  # bytes of address space for the capped runs (issue 29: 2 GB)
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    import zlib
+
+    return (len(body).to_bytes(4, "big") + kind + body
+            + zlib.crc32(kind + body).to_bytes(4, "big"))
+
+
+def zero_png(path: Path, width: int, height: int) -> Path:
+    """A valid all-black greyscale PNG, compressed row by row so that making it never holds
+    the image (20000 x 20000 is about 0.4 MB on disk and 400 MB decoded)."""
+    import zlib
+
+    packer, row, parts = zlib.compressobj(9), b"\0" * (width + 1), []
+    for _ in range(height):
+        parts.append(packer.compress(row))
+    parts.append(packer.flush())
+    header = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([8, 0, 0, 0, 0])
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", header)
+                     + _png_chunk(b"IDAT", b"".join(parts)) + _png_chunk(b"IEND", b""))
+    return path
+
+
+def png_claiming(path: Path, width: int, height: int) -> Path:
+    """``path``'s PNG with an IHDR (CRC made right) that claims ``width`` x ``height``."""
+    data = path.read_bytes()
+    body = width.to_bytes(4, "big") + height.to_bytes(4, "big") + data[24:29]
+    path.write_bytes(data[:8] + _png_chunk(b"IHDR", body) + data[33:])
+    return path
+
+
+def jpeg_claiming(path: Path, width: int, height: int) -> Path:
+    """A real JPEG whose frame header (SOF0) claims ``width`` x ``height``."""
+    data = bytearray(cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes())
+    sof = data.find(b"\xff\xc0")
+    data[sof + 5: sof + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    path.write_bytes(bytes(data))
+    return path
+
+
+def crafted_points3d(r: Run, tmp: Path) -> Path:
+    """A binary model whose points3D.bin has bytes 8-72 set to 0xFF: the first point's track
+    claims about 2^64 entries."""
+    import pycolmap
+
+    model = tmp / "model"
+    model.mkdir()
+    pycolmap.Reconstruction(str(r.model)).write_binary(str(model))
+    data = bytearray((model / "points3D.bin").read_bytes())
+    data[8:72] = b"\xff" * 64
+    (model / "points3D.bin").write_bytes(bytes(data))
+    return model
+
+
+def _one_image(tmp: Path, make: Callable[[Path], Path]) -> Path:
+    folder = tmp / "images"
+    folder.mkdir()
+    make(folder)
+    return folder
+
+
+# (id, command line, fragments of the error line): each run under MEMORY_CAP.
+BOUNDED = [
+    ("a 20000 x 20000 all-zero PNG",
+     lambda r, t: ["extract", "--images", _one_image(t, lambda f: zero_png(f / "z.png", 20000,
+                                                                          20000)),
+                   "--output", t / "f.h5"], ("400 megapixels", "z.png")),
+    ("a PNG 60000 px wide",
+     lambda r, t: ["extract", "--images", _one_image(t, lambda f: zero_png(f / "w.png", 60000,
+                                                                          1)),
+                   "--output", t / "f.h5"], ("sides up to 32766 px", "w.png")),
+    ("a PNG header of 60000 x 60000",
+     lambda r, t: ["extract", "--images", _one_image(t, lambda f: png_claiming(
+         zero_png(f / "h.png", 16, 16), 60000, 60000)), "--output", t / "f.h5"],
+     ("3600 megapixels", "h.png")),
+    ("a JPEG header of 65000 x 65000",
+     lambda r, t: ["extract", "--images", _one_image(t, lambda f: jpeg_claiming(
+         f / "j.jpg", 65000, 65000)), "--output", t / "f.h5"], ("megapixels", "j.jpg")),
+    ("points3D.bin with bytes 8-72 set to 0xFF",
+     lambda r, t: ["map", "--sfm", crafted_points3d(r, t), "--features", r.good / "features.h5",
+                   "--output", t / "m.h5"], ("points3D.bin",)),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", BOUNDED, ids=[c[0] for c in BOUNDED])
+def test_crafted_inputs_are_refused_under_a_memory_cap(run, tmp_path, case):
+    """Small files that declare huge content are refused from their headers and record counts,
+    in one line, by a process whose address space is capped at 2 GB."""
+    _, build, fragments = case
+    args = [str(a) for a in build(run, tmp_path)]
+    script = ("import resource, sys\n"
+              f"resource.setrlimit(resource.RLIMIT_AS, ({MEMORY_CAP}, {MEMORY_CAP}))\n"
+              "from dgcloc.cli import main\n"
+              "sys.argv = ['dgcloc', *sys.argv[1:]]\n"
+              "main()\n")
+    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    lines = message_lines(proc)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and "MemoryError" not in proc.stderr, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+    assert not (tmp_path / "f.h5").exists() and not (tmp_path / "m.h5").exists()

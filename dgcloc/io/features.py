@@ -96,24 +96,44 @@ def read_features_many(
         return {name: _read_group(fd, path, name, with_descriptors) for name in names}
 
 
+def _array(grp: h5py.Group, key: str, path: Path, name: str, shape: tuple,
+           kind: type = np.number) -> np.ndarray:
+    """``grp[key]`` checked against its expected shape (None: any length) and kind, so a
+    corrupt or foreign file is one line naming it, not a traceback in a later stage."""
+    data = grp[key][()]
+    fits = (data.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, data.shape,
+                                                                           strict=True)))
+    if not fits or not np.issubdtype(data.dtype, kind):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise DgclocError(f"corrupt features of {name!r}: {key} is {data.dtype} of shape "
+                          f"{data.shape}, expected numbers of shape {want}", path)
+    if np.issubdtype(data.dtype, np.floating) and not np.all(np.isfinite(data)):
+        raise DgclocError(f"corrupt features of {name!r}: {key} holds non-finite values", path)
+    return data
+
+
 def _read_group(fd: h5py.File, path: Path, name: str, with_descriptors: bool) -> Features:
     if name not in fd or "keypoints" not in fd[name]:
         raise DgclocError(f"image {name!r} is not in the features file", path)
     grp = fd[name]
-    keypoints = grp["keypoints"][()].astype(np.float32)
+    keypoints = _array(grp, "keypoints", path, name, (None, 2)).astype(np.float32)
     n = len(keypoints)
-    if "colors" in grp:
-        colors = grp["colors"][()].astype(np.uint8)
-    else:
+    if "colors" not in grp:
         raise DgclocError(f"image {name!r} has no 'colors' (extract with dgcloc)", path)
+    colors = _array(grp, "colors", path, name, (n, 3)).astype(np.uint8)
+    image_size = _array(grp, "image_size", path, name, (2,))
+    if np.any(image_size <= 0):
+        raise DgclocError(f"corrupt features of {name!r}: image_size {image_size.tolist()}", path)
     descriptors = None
     if with_descriptors and "descriptors" in grp:
-        descriptors = grp["descriptors"][()].T.astype(np.float32)
+        descriptors = _array(grp, "descriptors", path, name, (None, n)).T.astype(np.float32)
+    scores = (_array(grp, "scores", path, name, (n,)).astype(np.float32) if "scores" in grp
+              else np.ones(n, np.float32))
     return Features(
         keypoints=keypoints,
-        scores=grp["scores"][()].astype(np.float32) if "scores" in grp else np.ones(n, np.float32),
+        scores=scores,
         colors=colors,
-        image_size=tuple(int(v) for v in grp["image_size"][()]),
+        image_size=tuple(int(v) for v in image_size),
         descriptors=descriptors,
         scales=grp["scales"][()] if "scales" in grp else None,
         oris=grp["oris"][()] if "oris" in grp else None,
