@@ -204,6 +204,7 @@ def main(
     output = check_outputs(output, conf)
     workdir = Path(workdir) if workdir is not None else output.with_name(f"{output.stem}_adapt")
     start = conf.start_weights()
+    check_recipe(conf, start)
     holdout = sorted(holdout)
     stamp = run_id(images, sfm, conf, holdout)
     done = finished(output, stamp, conf)
@@ -248,6 +249,19 @@ def main(
         config=json.loads(json.dumps({**asdict(conf), "weights": str(start)}, default=str)))
     write_record(record, trainer.history, output, run_dir)
     return record
+
+
+def check_recipe(conf: AdaptConfig, start: Path) -> None:
+    """The loss and the frozen modules, checked against the model before the samples are
+    built (minutes on a large map)."""
+    from .model import load_matcher
+    from .model.losses import OT_LOSSES
+    from .training.trainer import trainable_parameters
+
+    if conf.loss not in OT_LOSSES:
+        raise DgclocError(f"--loss must be one of {', '.join(OT_LOSSES)}, got {conf.loss!r}")
+    if conf.freeze:
+        trainable_parameters(load_matcher(start), conf.freeze)  # an unknown module: refused
 
 
 def _check_not_past(last: Path, trainer, conf: AdaptConfig) -> None:

@@ -103,7 +103,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.model = (load_matcher(cfg.init_weights) if cfg.init_weights is not None
                       else DGCGNN(DGCGNNConfig(**cfg.model))).to(self.device)
-        self.trainable = _unfrozen(self.model, cfg.freeze)
+        self.trainable = trainable_parameters(self.model, cfg.freeze)
         self.optimizer = torch.optim.Adam(self.trainable, lr=cfg.lr)
         self.train_sets = self._train_sets()
         self.detector = trained_detector(self.train_sets, cfg.init_weights)
@@ -350,7 +350,7 @@ class Trainer:
                 "last_val": last, "output": str(self.out)}
 
 
-def _unfrozen(model: DGCGNN, frozen: Sequence[str]) -> list[torch.nn.Parameter]:
+def trainable_parameters(model: DGCGNN, frozen: Sequence[str]) -> list[torch.nn.Parameter]:
     """The parameters to train: those outside the ``frozen`` modules, which stop requiring
     gradients. An unknown module name is an error naming the model's modules."""
     modules = {name for name, _ in model.named_modules() if name}
