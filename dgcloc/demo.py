@@ -24,10 +24,11 @@ from rich.progress import track
 
 from . import layout, matchers
 from . import match as match_stage
+from .benchmark_records import THRESHOLDS as BENCHMARK_THRESHOLDS
 from .benchmark_records import summarize
 from .benchmark_scenes import SCENES, select_scenes
-from .evaluation import DEFAULT_THRESHOLDS, evaluate_poses
-from .geometry import camera_center
+from .evaluation import RecallThreshold, evaluate_poses
+from .geometry import Rigid3d
 from .io.atomic import atomic_path, write_text_atomic
 from .io.colmap import holdout_queries, read_model
 from .io.features import read_features_many
@@ -42,14 +43,20 @@ from .sfm import reconstruct
 from .verification import default_for
 
 DEMO_IMAGES = Path(__file__).parent / "data" / "sacre_coeur"
-UNITS = "SfM units"
+# Both cases in one unit: the camera-centre error as a percentage of the scene depth (the
+# median camera-to-point distance of the reference model), with the benchmark's thresholds.
+UNITS = "% of depth"
+THRESHOLDS = tuple(RecallThreshold(100 * t, r) for t, r in BENCHMARK_THRESHOLDS)
 CAPTURE_SCENE = "viking"  # a benchmark scene where the shipped DGC-GNN localizes
 CAPTURE_FOLD = 0
 
 
-def scene_scale(cam_centers: np.ndarray) -> float:
-    """Median distance of the cameras to their centroid: the scale errors are relative to."""
-    return float(np.median(np.linalg.norm(cam_centers - cam_centers.mean(0), axis=1)))
+def in_percent_of_depth(poses: Mapping[str, Rigid3d | None],
+                        depth: float) -> dict[str, Rigid3d | None]:
+    """The poses in a world scaled so that the scene depth is 100: their camera-centre errors
+    read as percentages of the depth, their rotation errors unchanged."""
+    return {name: None if p is None else Rigid3d(p.rotation, p.translation * 100.0 / depth)
+            for name, p in poses.items()}
 
 
 def default_matchers() -> list[str]:
@@ -118,9 +125,10 @@ def sacre_coeur(
     feature_path, full_map, retrieval = stage.features, stage.smap, stage.retrieval
     features_prov, names = stage.features_prov, full_map.image_names
 
+    from .benchmark import scene_depth
+
     feats = read_features_many(feature_path, names)
-    centers = np.array([camera_center(p) for p in gt.values()])
-    scale = scene_scale(centers)
+    depth = scene_depth(model_dir)
     pnp = PnPConfig()
     outputs: dict[str, Path] = {}
     evaluations = {}
@@ -158,38 +166,37 @@ def sacre_coeur(
              "matches": prov.fingerprint}, verify)
         stage_times = {**timings, "match": t_match, "localize": t_loc}
         evaluation = evaluate_poses(
-            {r.name: r.cam_from_world for r in results}, gt, names, DEFAULT_THRESHOLDS
-        )
+            in_percent_of_depth({r.name: r.cam_from_world for r in results}, depth),
+            in_percent_of_depth(gt, depth), names, THRESHOLDS)
         evaluations[matcher_name] = evaluation
         refused[matcher_name] = sum(r.rejected_pose is not None for r in results)
         extra = run_facts(full_map, workdir / layout.MAP, results,
                           RunConfig(matcher_name, topk=topk))
         extra["protocol"] = "leave-one-out on the bundled Sacré-Cœur photos"
-        extra["scene_scale"] = scale
-        extra["median_center_error_relative"] = evaluation.hloc.median_translation / scale
+        extra["scene_depth"] = depth
+        extra["median_center_error_relative"] = evaluation.hloc.median_translation / 100.0
         title = f"dgcloc demo: Sacré-Cœur leave-one-out ({matcher_name})"
         paths = write_report(evaluation, sub, title=title, units=UNITS, timings=stage_times,
                              extra=extra)
         print_report(evaluation, title=title, units=UNITS, console=console, timings=stage_times)
-        console.print(
-            f"median camera-centre error = {evaluation.hloc.median_translation:.4g} {UNITS} = "
-            f"{100 * extra['median_center_error_relative']:.2f} % of the scene scale "
-            f"({scale:.3g} {UNITS}, median camera distance to the centroid)"
-        )
+        console.print(f"errors in % of the scene depth ({depth:.3g} SfM units, the median "
+                      "camera-to-point distance of the reference model)")
         outputs.update({f"{matcher_name}:{k}": v for k, v in paths.items()})
         outputs[f"{matcher_name}:poses"] = poses_path
     if len(evaluations) > 1:
         table = comparison_table(evaluations, UNITS)
         write_text_atomic(workdir / "comparison.md", f"# Sacré-Cœur leave-one-out\n\n{table}")
-        console.print("\n[bold]side by side[/] (hloc protocol: camera-centre error, "
-                      "failures count as ∞)")
+        console.print("\n[bold]side by side[/] (hloc protocol: the camera-centre error; a "
+                      "query that is not localized counts as failed)")
         for name, ev in evaluations.items():
+            median = ("failed" if not np.isfinite(ev.hloc.median_translation) else
+                      f"{ev.hloc.median_translation:.2g} {UNITS} / "
+                      f"{ev.hloc.median_rotation_deg:.2g}°")
             console.print(
                 f"  {name:10s} localized {ev.hloc.n_localized}/{ev.hloc.n_queries} "
-                f"({refused[name]} weak poses refused by verification), median "
-                f"{ev.hloc.median_translation:.4g} {UNITS} / {ev.hloc.median_rotation_deg:.3g}°, "
-                f"recall {100 * ev.hloc.recall[ev.thresholds[1]]:.0f} % at "
-                f"{ev.thresholds[1].label(UNITS)}")
+                f"({refused[name]} weak poses refused by verification), median {median}, "
+                f"within {ev.thresholds[0].label(UNITS)}: "
+                f"{100 * ev.hloc.recall[ev.thresholds[0]]:.0f} %")
         console.print(
             "  These ten tourist photos are the hard, wide-baseline case: the shipped DGC-GNN "
             "does not localize them, and verification refuses its wrong poses instead of "
@@ -197,7 +204,7 @@ def sacre_coeur(
         outputs["comparison"] = workdir / "comparison.md"
     summary = {k: {"n_localized": e.hloc.n_localized, "n_queries": e.hloc.n_queries,
                    "n_refused": refused[k],
-                   "median_center_error": e.hloc.median_translation,
+                   "median_center_error_pct_of_depth": e.hloc.median_translation,
                    "median_rotation_deg": e.hloc.median_rotation_deg}
                for k, e in evaluations.items()}
     return outputs, summary

@@ -177,7 +177,8 @@ def main(
     )
     with atomic_path(matches_path) as tmp, open_h5(tmp, "w") as fd:
         write_h5(fd, provenance(features_prov, scene_map, lists, matcher, topk, queries))
-        for name in track(list(queries), description="match", disable=not progress):
+        for name in track(list(queries), description=f"match ({matcher.name})",
+                          disable=not progress):
             features = read_features(feature_path, name)
             check_image_size(name, queries[name], features, feature_path)
             if matcher.needs_descriptors and features.descriptors is None:

@@ -36,6 +36,9 @@ PNG_NAME = "error_curves.png"
 FIGURE_SIZE_IN = (10.0, 4.0)
 FIGURE_DPI = 100
 
+# One line under each printed table: what its two columns are (PROTOCOL_NOTES in full).
+COLUMNS_CAPTION = ("hloc: a failed query counts as failed in the statistics; gomatch: the "
+                   "statistics of the localized queries only (the GoMatch/DGC-GNN code's)")
 PROTOCOL_NOTES = {
     "hloc": (
         "hloc: translation error is the camera-centre distance ||C_est - C_gt||, failed or "
@@ -199,7 +202,7 @@ def print_report(
 ) -> None:
     """Print both protocols (and the stage timings) as rich tables, then the protocol notes."""
     console = console or Console()
-    table = Table(title=escape(title))
+    table = Table(title=escape(title), caption=COLUMNS_CAPTION, caption_justify="left")
     table.add_column("metric")
     for p in METRIC_PROTOCOLS:
         table.add_column(p, justify="right")
@@ -251,14 +254,17 @@ def _summary_rows(evaluation: Evaluation, units: str) -> list[tuple[str, list[st
     rows = [
         ("localized", [f"{s.n_localized} / {s.n_queries}" for s in summaries]),
         (f"median t ({units})", [_fmt(s.median_translation) for s in summaries]),
-        ("median R", [_fmt_deg(s.median_rotation_deg) for s in summaries]),
+        ("median R", [_fmt_deg(s.median_rotation_deg, s.median_translation)
+                      for s in summaries]),
         (
             f"t quantiles 25/50/75 % ({units})",
             [" / ".join(_fmt(x) for x in s.translation_quantiles) for s in summaries],
         ),
         (
             "R quantiles 25/50/75 %",
-            [" / ".join(_fmt_deg(x) for x in s.rotation_quantiles) for s in summaries],
+            [" / ".join(_fmt_deg(r, t) for r, t in zip(s.rotation_quantiles,
+                                                       s.translation_quantiles, strict=True))
+             for s in summaries],
         ),
     ]
     for t in evaluation.thresholds:
@@ -406,14 +412,19 @@ def _jsonable(obj: object) -> object:
 
 
 def _fmt(x: float) -> str:
+    """A statistic of errors: "failed" where the hloc protocol's failures (∞) reach it."""
     if math.isnan(x):
         return "–"
     if math.isinf(x):
-        return "∞"
+        return "failed"
     return f"{x:.4g}"
 
 
-def _fmt_deg(x: float) -> str:
+def _fmt_deg(x: float, translation: float = 0.0) -> str:
+    """A rotation statistic; "failed" where the paired translation statistic is a failure's
+    (failures count as 180°, which would read as a real error)."""
+    if math.isinf(translation):
+        return "failed"
     return _fmt(x) if not math.isfinite(x) else f"{x:.3g}°"
 
 

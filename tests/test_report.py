@@ -102,7 +102,9 @@ def test_print_report():
     print_report(_evaluation(), title="demo", units="m", console=console, timings={"match": 2.0})
     text = console.export_text()
     assert "hloc" in text and "gomatch" in text
-    assert "3 / 4" in text and "∞" in text
+    assert "3 / 4" in text and "∞" not in text and "180°" not in text
+    # 1 of 4 failed: the 75 % quantiles are a failure's, shown as such; the columns explained
+    assert "/ failed" in text and "hloc: a failed query counts as failed" in text
     assert "total" in text
 
 
