@@ -75,6 +75,18 @@ def lever_rows(runs: Sequence[RunRecord]) -> list[LeverRow]:
     return rows
 
 
+def common_queries(runs: Sequence[RunRecord]) -> list[RunRecord]:
+    """The runs restricted to the (scene, query) pairs every label has, so that rows compare
+    the same queries (a variant run on some folds only is compared on those)."""
+    by_label: dict[str, set] = {}
+    for r in runs:
+        by_label.setdefault(group_of(r.matcher), set()).update((r.scene, q.name) for q in r.queries)
+    shared = set.intersection(*by_label.values()) if by_label else set()
+    for r in runs:
+        r.queries = [q for q in r.queries if (r.scene, q.name) in shared]
+    return [r for r in runs if r.queries]
+
+
 def markdown(rows: Sequence[LeverRow]) -> str:
     (t1, r1), (t5, r5) = THRESHOLDS[0], THRESHOLDS[1]
     lines = [f"| label | solver | queries | every pose ({t1:.0%}, {r1:g}°) | every pose "
@@ -95,7 +107,9 @@ def main() -> None:
     runs = validation_runs(args.records)
     if args.label:
         runs = [r for r in runs if group_of(r.matcher) in args.label]
-    print(f"validation scenes: {', '.join(sorted({r.scene for r in runs}))}")
+    runs = common_queries(runs)
+    print(f"validation scenes: {', '.join(sorted({r.scene for r in runs}))}; the queries every "
+          "label has")
     print(markdown(lever_rows(runs)))
 
 
