@@ -1,9 +1,16 @@
 """Small hand-built inputs shared by several test modules."""
 
+from collections.abc import Sequence
+from pathlib import Path
+
 import numpy as np
 
 from dgcloc import provenance, scene_map
+from dgcloc.datasets.flat_text import format_numbers, join_records, join_rows
+from dgcloc.datasets.model_arrays import ModelArrays, principal_point
+from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera
+from dgcloc.io.atomic import write_text_atomic
 from dgcloc.io.features import Features, write_features
 from dgcloc.io.h5 import open_h5
 from dgcloc.scene_map import SceneMap
@@ -57,3 +64,35 @@ def toy_map(features=TOY_FEATURES) -> SceneMap:
         provenance=provenance.Provenance.create("map", {"toy": True},
                                                 {"features": features.fingerprint}),
     )
+
+
+def write_nvm(path: Path, models: Sequence[ModelArrays]) -> None:
+    """NVM_V3 of SIMPLE_RADIAL / pinhole models, as COLMAP's ExportNVM writes it."""
+    parts = ["NVM_V3\n"]
+    for model in models:
+        cam_lines = []
+        for i, name in enumerate(model.image_names):
+            cam = model.camera(i)
+            if cam.model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE"):
+                raise DgclocError(f"NVM stores SIMPLE_RADIAL or pinhole cameras, not "
+                                  f"{cam.model} ({name})")
+            k = -cam.params[3] if cam.model == "SIMPLE_RADIAL" else 0.0
+            pose = model.cam_from_world(i)
+            values = [cam.mean_focal, *pose.quat_wxyz, *pose.origin_of_source, k, 0]
+            cam_lines.append(" ".join([name, *format_numbers(np.array(values))]) + "\n")
+        kp_img = model.keypoint_image()
+        has = np.flatnonzero(model.kp_point >= 0)
+        order = has[np.argsort(model.kp_point[has], kind="stable")]
+        pp = np.array([principal_point(model.camera(i)) for i in range(model.num_images)]
+                      ).reshape(-1, 2)
+        rel = model.kp_xy[order] - pp[kp_img[order]]
+        idx2d = np.arange(len(model.kp_point)) - np.repeat(model.kp_offsets[:-1],
+                                                           np.diff(model.kp_offsets))
+        elems = np.char.add(" ", join_rows(format_numbers(np.c_[kp_img[order], idx2d[order],
+                                                                rel])))
+        n_obs = np.bincount(model.kp_point[has], minlength=len(model.point_ids))
+        heads = join_rows(format_numbers(np.c_[model.xyz, model.rgb, n_obs]))
+        parts += ["\n", f"{model.num_images}\n", *cam_lines, "\n", f"{len(heads)}",
+                  join_records(heads, elems, n_obs), "\n"]
+    parts.append("\n0\n")
+    write_text_atomic(path, "".join(parts))

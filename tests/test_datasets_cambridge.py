@@ -5,12 +5,13 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+from builders import write_nvm
 from conftest import shared_path
 from test_datasets import grid_model, stairs_frames, stairs_root
 
 from dgcloc.datasets import cambridge, check, prepare_scene, write_generic_scene
 from dgcloc.datasets.model_arrays import ModelArrays, scale_camera
-from dgcloc.datasets.nvm import import_nvm, nvm_to_model, read_nvm, write_nvm
+from dgcloc.datasets.nvm import nvm_to_model, read_nvm
 from dgcloc.errors import DgclocError
 from dgcloc.geometry import Camera
 from dgcloc.io.text import read_query_list
@@ -130,8 +131,8 @@ def test_reconstruction_nvm_round_trip_and_as_reference(cambridge_root, tmp_path
     np.testing.assert_allclose(model.kp_xy, reference.kp_xy, atol=1e-9)
     for name, pose in reference.poses().items():
         np.testing.assert_allclose(model.poses()[name].rotation, pose.rotation, atol=1e-12)
-    out = import_nvm(scene / "reconstruction.nvm", tmp_path / "nvm_model",
-                     image_sizes={n: (1280, 960) for n in nvm.names})
+    out = nvm_to_model(nvm, image_sizes={n: (1280, 960) for n in nvm.names}).write(
+        tmp_path / "nvm_model")
     assert ModelArrays.read(out).image_names == full.image_names
     inputs = prepare_scene("cambridge", "ShopFacade", root, tmp_path, reference="nvm")
     assert inputs.db_names == train

@@ -1,4 +1,4 @@
-"""The VisualSFM NVM_V3 reader, importer and writer, on :class:`ModelArrays`.
+"""The VisualSFM NVM_V3 reader and its conversion to :class:`ModelArrays`.
 
 NVM (``reconstruction.nvm`` of Cambridge Landmarks, Aachen's ``aachen_cvpr2018_db.nvm``)
 follows VisualSFM and the conventions of COLMAP's ``Reconstruction::ExportNVM``:
@@ -9,12 +9,13 @@ follows VisualSFM and the conventions of COLMAP's ``Reconstruction::ExportNVM``:
   principal point, taken as the image centre (w/2, h/2) in COLMAP's pixel convention;
 * VisualSFM undistorts measurements (x_u = x_d (1 + r |x_d|²), normalised coordinates)
   while COLMAP distorts projections, so SIMPLE_RADIAL k = −r, the first-order inverse
-  that ExportNVM also writes. A COLMAP → NVM → COLMAP round trip is exact.
+  that ExportNVM also writes. A COLMAP → NVM → COLMAP round trip is exact (the tests write
+  NVM files as ExportNVM does: ``tests/builders.write_nvm``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,17 +23,13 @@ import numpy as np
 
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d, quat_wxyz_to_rotmat
-from ..io.atomic import write_text_atomic
 from .flat_text import (
     csr_offsets,
     data_lines,
-    format_numbers,
-    join_records,
-    join_rows,
     parse_flat_floats,
     parse_floats,
 )
-from .model_arrays import ModelArrays, image_size, principal_point
+from .model_arrays import ModelArrays, image_size
 
 
 @dataclass
@@ -215,52 +212,3 @@ def nvm_to_model(
         kp_xy=nvm.obs_xy[order] + wh[nvm.obs_image[order]] / 2,
         kp_point=nvm.obs_point[order],
     )
-
-
-def import_nvm(
-    nvm_path: Path,
-    out_dir: Path,
-    image_dir: Path | None = None,
-    image_sizes: Mapping[str, tuple[int, int]] | None = None,
-    model_index: int | None = None,
-) -> Path:
-    """Write an NVM model as a binary COLMAP model (the largest one unless ``model_index``)."""
-    models = read_nvm(nvm_path)
-    if model_index is None:
-        model_index = int(np.argmax([len(m.names) for m in models]))
-    if not 0 <= model_index < len(models):
-        raise DgclocError(f"model {model_index} requested, the file has {len(models)}",
-                          nvm_path)
-    return nvm_to_model(models[model_index], image_dir, image_sizes).write(out_dir)
-
-
-def write_nvm(path: Path, models: Sequence[ModelArrays]) -> None:
-    """NVM_V3 of SIMPLE_RADIAL / pinhole models, as COLMAP's ExportNVM writes it."""
-    parts = ["NVM_V3\n"]
-    for model in models:
-        cam_lines = []
-        for i, name in enumerate(model.image_names):
-            cam = model.camera(i)
-            if cam.model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE"):
-                raise DgclocError(f"NVM stores SIMPLE_RADIAL or pinhole cameras, not "
-                                  f"{cam.model} ({name})")
-            k = -cam.params[3] if cam.model == "SIMPLE_RADIAL" else 0.0
-            pose = model.cam_from_world(i)
-            values = [cam.mean_focal, *pose.quat_wxyz, *pose.origin_of_source, k, 0]
-            cam_lines.append(" ".join([name, *format_numbers(np.array(values))]) + "\n")
-        kp_img = model.keypoint_image()
-        has = np.flatnonzero(model.kp_point >= 0)
-        order = has[np.argsort(model.kp_point[has], kind="stable")]
-        pp = np.array([principal_point(model.camera(i)) for i in range(model.num_images)]
-                      ).reshape(-1, 2)
-        rel = model.kp_xy[order] - pp[kp_img[order]]
-        idx2d = np.arange(len(model.kp_point)) - np.repeat(model.kp_offsets[:-1],
-                                                           np.diff(model.kp_offsets))
-        elems = np.char.add(" ", join_rows(format_numbers(np.c_[kp_img[order], idx2d[order],
-                                                                rel])))
-        n_obs = np.bincount(model.kp_point[has], minlength=len(model.point_ids))
-        heads = join_rows(format_numbers(np.c_[model.xyz, model.rgb, n_obs]))
-        parts += ["\n", f"{model.num_images}\n", *cam_lines, "\n", f"{len(heads)}",
-                  join_records(heads, elems, n_obs), "\n"]
-    parts.append("\n0\n")
-    write_text_atomic(path, "".join(parts))
