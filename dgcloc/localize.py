@@ -64,8 +64,8 @@ def recorded_rule(matches_prov: Provenance, features_prov: Provenance) -> Verify
     matcher = matches_prov.settings.get("matcher", {})
     if not isinstance(matcher, dict):
         matcher = {}
-    return default_for(str(matcher.get("name", "")), "adapted_to_map" in matcher,
-                       detector_of(features_prov.settings))
+    adapted = "adapted_to_map" in matcher and not matches_prov.settings.get("adapted_on_queries")
+    return default_for(str(matcher.get("name", "")), adapted, detector_of(features_prov.settings))
 
 
 # The independent estimate each pose is checked against (verification.solver_apart).

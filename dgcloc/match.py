@@ -132,25 +132,44 @@ def provenance(
     topk: int,
     queries: Mapping[str, Camera],
 ) -> Provenance:
-    """What a matches file is made from: features, map, pairs, matcher and query cameras."""
+    """What a matches file is made from: features, map, pairs, matcher and query cameras (and
+    the queries adapted weights were trained on, which then verify with the strict rule)."""
+    settings = {"pairs": fingerprint(pairs={q: list(d) for q, d in lists.items()}),
+                "matcher": describe_matcher(matcher), "topk": topk,
+                "queries": {n: c.to_tokens() for n, c in queries.items()}}
+    seen = queries_seen_in_adaptation(matcher, queries)
+    if seen:  # only then: the fingerprints of every other run stay as they were
+        settings["adapted_on_queries"] = seen
     return Provenance.create(
-        "match",
-        {"pairs": fingerprint(pairs={q: list(d) for q, d in lists.items()}),
-         "matcher": describe_matcher(matcher), "topk": topk,
-         "queries": {n: c.to_tokens() for n, c in queries.items()}},
+        "match", settings,
         {"features": features.fingerprint, "map": scene_map.provenance.fingerprint},
     )
+
+
+def queries_seen_in_adaptation(matcher: Matcher, queries: Mapping[str, Camera]) -> list[str]:
+    """The queries among the images the matcher's weights were adapted on (none for weights
+    that were not adapted)."""
+    return sorted(set(queries) & set((getattr(matcher, "adaptation", None) or {})
+                                     .get("images", ())))
+
+
+def adapted_rule_applies(matcher: Matcher, queries: Mapping[str, Camera]) -> bool:
+    """Whether these queries' poses verify with the adapted weights' looser rule: weights
+    adapted to the map that never trained on one of the queries. Weights that saw a query
+    verify with the matcher's own, strict rule."""
+    return "adapted_to_map" in matcher.describe() and not queries_seen_in_adaptation(matcher,
+                                                                                      queries)
 
 
 def warn_if_adapted_on_queries(matcher: Matcher, queries: Mapping[str, Camera]) -> None:
     """Weights adapted on a map that held some of the queries have seen those images: their
     poses say nothing of how the adapted weights localize new photos."""
-    seen = sorted(set(queries) & set((getattr(matcher, "adaptation", None) or {})
-                                     .get("images", ())))
+    seen = queries_seen_in_adaptation(matcher, queries)
     if seen:
         logger.warning(f"the weights were adapted on a map that holds "
                        f"{plural(len(seen), 'query', 'queries')} (e.g. {seen[0]}): their poses do "
-                       "not test the adapted weights on new photos; adapt with --holdout")
+                       "not test the adapted weights on new photos, and they verify with the "
+                       "strict rule of unadapted weights; adapt with --holdout")
 
 
 def main(
