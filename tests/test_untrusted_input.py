@@ -774,6 +774,7 @@ def test_crafted_inputs_are_refused_under_a_memory_cap(run, tmp_path, case):
     """Small files that declare huge content are refused from their headers and record counts,
     in one line, by a process whose address space is capped at 2 GB."""
     _, build, fragments = case
+    before = digests(run.good)
     args = [str(a) for a in build(run, tmp_path)]
     script = ("import resource, sys\n"
               f"resource.setrlimit(resource.RLIMIT_AS, ({MEMORY_CAP}, {MEMORY_CAP}))\n"
@@ -789,3 +790,4 @@ def test_crafted_inputs_are_refused_under_a_memory_cap(run, tmp_path, case):
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
     assert not (tmp_path / "f.h5").exists() and not (tmp_path / "m.h5").exists()
+    assert digests(run.good) == before, "a refused command changed the run's files"
