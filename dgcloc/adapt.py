@@ -49,13 +49,26 @@ MAX_PAIRS_PER_IMAGE = 10  # the pair selection keeps at most 10 covisible partne
 NOT_IDENTITY = ("weights", "minutes", "steps", "checkpoint_every", "threads")
 
 
+# The budget of an adaptation (the best of 2, 5 and 10 minutes on the validation scenes,
+# docs/model_card.md), and the map size from which the whole run adapts DGC-GNN by default
+# (docs/localization_benchmark.md, "Scene adaptation: where it pays": measured on the
+# validation scenes).
+DEFAULT_MINUTES = 10.0
+ADAPT_FROM_DB_IMAGES = 30
+
+
+def adapts_by_default(num_db_images: int) -> bool:
+    """Whether a whole run adapts DGC-GNN to a map of ``num_db_images`` database images when
+    neither ``--adapt`` nor ``--no-adapt`` is given: below the size, adaptation did not pay."""
+    return num_db_images >= ADAPT_FROM_DB_IMAGES
+
+
 @dataclass(frozen=True)
 class AdaptConfig:
     """The adaptation recipe (docs/model_card.md, "Scene adaptation", says how it was chosen)."""
 
     weights: Path | None = None  # start from these; None: the shipped weights
-    # the best of 2, 5 and 10 minutes on the validation scenes (docs/model_card.md)
-    minutes: float | None = bounded(10.0, MINUTES, "--minutes")
+    minutes: float | None = bounded(DEFAULT_MINUTES, MINUTES, "--minutes")
     steps: int | None = bounded(None, STEPS, "--steps")  # given: the budget is in steps
     # chosen on the validation scenes (docs/model_card.md): 3e-4 beat 1e-4 by one query
     lr: float = bounded(3e-4, POSITIVE, "--lr")

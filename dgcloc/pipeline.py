@@ -64,9 +64,15 @@ class RunConfig:
     max_keypoints: int = bounded(1024, COUNT)
     pnp: PnPConfig = field(default_factory=PnPConfig)
     verify: VerifyConfig | None = None  # None: the matcher's rule (verification.DEFAULTS)
+    # changes to the matcher's rule (enabled, thresholds) when ``verify`` is None: the rule
+    # itself depends on whether the run adapts the weights
+    verify_changes: dict = field(default_factory=dict)
     units: str = "scene units"
-    # dgcgnn: first adapt the weights to the map's database images for this many minutes
-    # (dgcloc.adapt), cached in the work directory under the map's fingerprint.
+    # dgcgnn: adapt the weights to the map's database images first (dgcloc.adapt), cached in
+    # the work directory under the map's fingerprint. None: by the map's size
+    # (adapt.adapts_by_default), unless weights are given; False: zero-shot.
+    adapt: bool | None = None
+    # the adaptation's budget (None: adapt.DEFAULT_MINUTES); given, the run adapts
     adapt_minutes: float | None = bounded(None, POSITIVE, "--adapt-minutes")
     # Keypoints (features.DETECTORS); None: the matcher's own (xfeat for lighterglue and
     # xfeat-nn), else sift.
@@ -74,9 +80,12 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
-        if self.adapt_minutes is not None and self.matcher != "dgcgnn":
-            raise DgclocError(f"--adapt-minutes adapts DGC-GNN; it cannot be given with "
-                              f"--matcher {self.matcher}")
+        if (self.adapt or self.adapt_minutes is not None) and self.matcher != "dgcgnn":
+            raise DgclocError(f"--adapt / --adapt-minutes adapt DGC-GNN; they cannot be given "
+                              f"with --matcher {self.matcher}")
+        if self.adapt is False and self.adapt_minutes is not None:
+            raise DgclocError("--adapt-minutes is the budget of an adaptation; it cannot be "
+                              "given with --no-adapt")
         needed = matchers.required_detector(self.matcher)
         if self.detector is None:
             self.detector = matchers.native_detector(self.matcher)
@@ -325,11 +334,14 @@ def run_scene(
                            progress, timings=timings)
     t = time.perf_counter()
     options = dict(conf.matcher_options)
-    if conf.adapt_minutes is not None:
+    minutes = adaptation_minutes(conf, scene, stage.smap)
+    if minutes is not None:
         options["weights"] = adapted_weights(scene, workdir, stage.map_prov.fingerprint,
-                                             conf.adapt_minutes, options.get("weights"),
+                                             minutes, options.get("weights"),
                                              progress, console)
         timings["adapt"] = time.perf_counter() - t
+        console.print(f"adaptation: {timings['adapt']:.0f} s (the first run of a map trains, "
+                      "a later one reuses its weights)")
         t = time.perf_counter()
     matcher = matchers.create(conf.matcher, **options)
     matches_path = workdir / layout.matches(conf.matcher)
@@ -339,8 +351,10 @@ def run_scene(
     timings["match"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    verify = conf.verify or default_for(conf.matcher, "adapted_to_map" in matcher.describe(),
-                                        conf.detector)
+    verify = conf.verify or replace(
+        default_for(conf.matcher, match_stage.adapted_rule_applies(matcher, query_cams),
+                    conf.detector),
+        **conf.verify_changes)
     results, inputs = localize_all(stage.features, stage.smap, matches_path, query_cams,
                                    conf.pnp, progress, verify)
     poses_path, log_path = write_pose_outputs(workdir / layout.POSES, results, conf.pnp,
@@ -393,6 +407,27 @@ def refuse_other_run(workdir: Path, conf: RunConfig) -> None:
         if detector != conf.detector:
             raise DgclocError(f"holds {detector} keypoints; a run of {this} would replace them: "
                               "give another --workdir, or remove it", features)
+
+
+def adaptation_minutes(conf: RunConfig, scene: Scene, smap: SceneMap) -> float | None:
+    """The minutes DGC-GNN is adapted to this map before matching; None: zero-shot. Asked
+    for (``adapt``, ``adapt_minutes``), it adapts; not asked, it adapts the shipped weights
+    to a map of at least ``adapt.ADAPT_FROM_DB_IMAGES`` database images with a model to
+    train on (docs/localization_benchmark.md, "Scene adaptation: where it pays")."""
+    from . import adapt
+
+    if conf.matcher != "dgcgnn" or conf.adapt is False:
+        return None
+    if conf.adapt or conf.adapt_minutes is not None:
+        return conf.adapt_minutes or adapt.DEFAULT_MINUTES
+    if conf.matcher_options.get("weights") is not None or scene.sfm is None \
+            or not adapt.adapts_by_default(smap.num_images):
+        return None
+    logger.warning(
+        f"the map has {smap.num_images} database images (≥ {adapt.ADAPT_FROM_DB_IMAGES}): "
+        f"DGC-GNN is adapted to it for {adapt.DEFAULT_MINUTES:g} minutes first, once per map "
+        "(--no-adapt: zero-shot)")
+    return adapt.DEFAULT_MINUTES
 
 
 def adapted_weights(scene: Scene, workdir: Path, map_fingerprint: str, minutes: float,
@@ -450,7 +485,8 @@ def run_benchmark_scene(
     conf = RunConfig(matcher=matcher, matcher_options=dict(matcher_options or {}),
                      topk=topk if topk is not None else protocol.topk,
                      pnp=configure(protocol.pnp, pnp_overrides), units=inputs.units,
-                     verify=verify, detector=detector)
+                     verify=verify, detector=detector,
+                     adapt=False)  # a paper's protocol is zero-shot, so numbers compare
     console.print(f"[bold]{inputs.dataset} / {inputs.scene}[/] ({protocol.name}, route "
                   f"{inputs.route}, {conf.detector} keypoints)")
     scene = scene_from_dataset(inputs)

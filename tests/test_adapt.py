@@ -74,9 +74,8 @@ def test_budget_resume_and_loading(maupertuis, tmp_path, caplog):
     assert "adapted_to_map" not in matchers.create("dgcgnn").describe()
     from dgcloc.cli.localize import _adapted  # the CLI's choice of verification rule
 
-    assert _adapted(tmp_path / "a.pt", None)
-    assert not _adapted(adapt.AdaptConfig().start_weights(), None)
-    assert _adapted(None, adapt_minutes=2.0)
+    assert _adapted(tmp_path / "a.pt")
+    assert not _adapted(adapt.AdaptConfig().start_weights())
     # Adapted on the whole map (no --holdout): a query among its images is warned about.
     from dgcloc.match import warn_if_adapted_on_queries
 
@@ -87,7 +86,34 @@ def test_budget_resume_and_loading(maupertuis, tmp_path, caplog):
         warn_if_adapted_on_queries(matchers.create("dgcgnn"), {"01.jpg": None})
     assert [r.getMessage() for r in caplog.records] == [
         "the weights were adapted on a map that holds 1 query (e.g. 01.jpg): their poses do not "
-        "test the adapted weights on new photos; adapt with --holdout"]
+        "test the adapted weights on new photos, and they verify with the strict rule of "
+        "unadapted weights; adapt with --holdout"]
+    # ... and those poses verify with the strict rule, in a whole run and in stage mode alike
+    from dgcloc.localize import recorded_rule
+    from dgcloc.match import adapted_rule_applies, provenance
+    from dgcloc.provenance import Provenance
+
+    assert not adapted_rule_applies(matcher, {"01.jpg": None, "new.jpg": None})
+    assert adapted_rule_applies(matcher, {"new.jpg": None})
+    assert not adapted_rule_applies(matchers.create("dgcgnn"), {"new.jpg": None})
+
+    class _Map:
+        provenance = Provenance.create("map", {}, {})
+
+    features = Provenance.create("extract", {}, {})
+    camera = adapt_camera()
+    seen = provenance(features, _Map(), {"01.jpg": []}, matcher, 3, {"01.jpg": camera})
+    unseen = provenance(features, _Map(), {"new.jpg": []}, matcher, 3, {"new.jpg": camera})
+    assert seen.settings["adapted_on_queries"] == ["01.jpg"]
+    assert "adapted_on_queries" not in unseen.settings
+    assert recorded_rule(seen, features) == default_for("dgcgnn")
+    assert recorded_rule(unseen, features) == default_for("dgcgnn", adapted=True)
+
+
+def adapt_camera():
+    from dgcloc.geometry import Camera
+
+    return Camera("SIMPLE_PINHOLE", 640, 480, (500.0, 320.0, 240.0))
 
 
 def replace_steps(steps):
@@ -119,8 +145,41 @@ def test_whole_run_adapts_before_matching(maupertuis, tmp_path):
     matches = read_h5_file(tmp_path / "matches-dgcgnn.h5", "match")
     assert matches.settings["matcher"]["weights_sha256"] == file_digest(adapted[0])
     assert json.loads(out.log.read_text())["verify"] == asdict(default_for("dgcgnn", adapted=True))
-    with pytest.raises(DgclocError, match="--adapt-minutes adapts DGC-GNN"):
+    with pytest.raises(DgclocError, match="adapt DGC-GNN; they cannot be given"):
         RunConfig(matcher="sift-nn", adapt_minutes=1.0)
+    with pytest.raises(DgclocError, match="cannot be given with --no-adapt"):
+        RunConfig(matcher="dgcgnn", adapt=False, adapt_minutes=1.0)
+
+
+def test_whole_run_adapts_large_maps_by_default_once(maupertuis, tmp_path, monkeypatch):
+    """The adaptation rule (adapt.adapts_by_default): a map below the size stays zero-shot; a
+    map at the size adapts once, with the adapted rule, and the next run reuses the weights;
+    --no-adapt stays zero-shot on it. The Maupertuis map (3 database images) plays both sizes."""
+    from dgcloc.pipeline import RunConfig, run
+
+    images, sfm = maupertuis
+    conf = RunConfig(matcher="dgcgnn", topk=3)
+    assert not adapt.adapts_by_default(adapt.ADAPT_FROM_DB_IMAGES - 1)
+    assert adapt.adapts_by_default(adapt.ADAPT_FROM_DB_IMAGES)
+
+    small = run(tmp_path / "small", images, sfm, holdout=["02.jpg"], conf=conf, progress=False)
+    assert "adapt" not in small.timings and not list((tmp_path / "small").glob("adapted-*"))
+    assert json.loads(small.log.read_text())["verify"] == asdict(default_for("dgcgnn"))
+
+    monkeypatch.setattr(adapt, "ADAPT_FROM_DB_IMAGES", 3)
+    monkeypatch.setattr(adapt, "DEFAULT_MINUTES", 0.001)
+    large = run(tmp_path / "large", images, sfm, holdout=["02.jpg"], conf=conf, progress=False)
+    (weights,) = (tmp_path / "large").glob("adapted-*-0.001min.pt")
+    assert "adapt" in large.timings
+    assert json.loads(large.log.read_text())["verify"] == asdict(
+        default_for("dgcgnn", adapted=True))
+    trained = (weights.stat().st_mtime_ns, file_digest(weights))
+    again = run(tmp_path / "large", images, sfm, holdout=["02.jpg"], conf=conf, progress=False)
+    assert (weights.stat().st_mtime_ns, file_digest(weights)) == trained  # reused, not retrained
+    assert again.timings["adapt"] < large.timings["adapt"]
+    off = run(tmp_path / "off", images, sfm, holdout=["02.jpg"],
+              conf=replace(conf, adapt=False), progress=False)
+    assert "adapt" not in off.timings and not list((tmp_path / "off").glob("adapted-*"))
 
 
 def test_a_map_without_samples_is_refused_in_one_line(maupertuis, tmp_path, monkeypatch):

@@ -16,6 +16,7 @@ from typing import Annotated
 import typer
 
 from .. import layout
+from ..adapt import ADAPT_FROM_DB_IMAGES, DEFAULT_MINUTES
 from ..errors import DgclocError
 from ..verification import DEFAULTS as VERIFY_DEFAULTS
 from . import common
@@ -103,9 +104,13 @@ MaxSolverApart = _opt(float | None, "Verification: largest distance between this
                       f"inlier depth (default: {_rule_defaults('max_solver_apart')}).",
                       panel=VERIFICATION)
 Units = _opt(str, "Units of the scene, for reports.")
-AdaptMinutes = _opt(float | None, "dgcgnn, whole run: first adapt the weights to the map's "
-                    "database images for this many minutes (`dgcloc adapt`; cached in "
-                    "--workdir).", panel=MATCHING)
+Adapt = _opt(bool | None, "dgcgnn, whole run: adapt the weights to the map's database images "
+             "first (`dgcloc adapt`, once per map, cached in --workdir); default: when the map "
+             f"has at least {ADAPT_FROM_DB_IMAGES} database images and no --weights are given "
+             "(docs/localization_benchmark.md, \"Scene adaptation: where it pays\").",
+             "--adapt/--no-adapt", panel=MATCHING)
+AdaptMinutes = _opt(float | None, "dgcgnn, whole run: the adaptation's budget in minutes "
+                    f"(default: {DEFAULT_MINUTES:g}); given, the run adapts.", panel=MATCHING)
 DetectorName = _opt(str | None, "Whole run or --dataset/--scene: sift | xfeat "
                     "(dgcloc\\[learned]); default: the matcher's (xfeat for lighterglue and "
                     "xfeat-nn), else sift.", panel=MATCHING)
@@ -123,7 +128,7 @@ DATASET_MODE_OPTIONS = frozenset({
     "min_inliers", "min_coverage", "max_rival_ratio", "max_solver_apart", "detector"})
 # Whole run: everything but the stage-mode inputs and the benchmark's.
 WHOLE_RUN_OPTIONS = (frozenset(DATASET_MODE_OPTIONS | STAGE_MODE_OPTIONS | {
-    "images", "sfm", "holdout", "pairs_path", "adapt_minutes"})
+    "images", "sfm", "holdout", "pairs_path", "adapt", "adapt_minutes"})
     - {"dataset", "scene", "root", "route", "matches", "features", "map_path", "output_path"})
 PNP_OPTIONS = ("solver", "method", "max_error_px", "iterations", "confidence", "seed")
 RULE_THRESHOLDS = ("min_inliers", "min_coverage", "max_rival_ratio", "max_solver_apart")
@@ -167,6 +172,7 @@ def localize(
     max_rival_ratio: MaxRivalRatio = None,
     max_solver_apart: MaxSolverApart = None,
     units: Units = "scene units",
+    adapt: Adapt = None,
     adapt_minutes: AdaptMinutes = None,
     detector: DetectorName = None,
 ):
@@ -178,17 +184,23 @@ def localize(
     newest one).
     """
     check_count("--topk", topk)
-    thresholds = {k: ctx.params[k] for k in RULE_THRESHOLDS if ctx.params[k] is not None}
-    if thresholds and not verify:
-        raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio / "
-                          "--max-solver-apart are verification thresholds; they cannot be given "
-                          "with --no-verify")
+    thresholds = _thresholds(ctx.params)
     if dataset is not None or scene is not None:
         _benchmark_scene(ctx, thresholds)
     elif matches is not None or not (images or sfm or holdout or pairs_path or detector):
         _stage_mode(ctx, thresholds)
     else:
         _whole_run(ctx, thresholds)
+
+
+def _thresholds(params: dict) -> dict:
+    """The verification thresholds given (refused with --no-verify, which has none)."""
+    thresholds = {k: params[k] for k in RULE_THRESHOLDS if params[k] is not None}
+    if thresholds and not params["verify"]:
+        raise DgclocError("--min-inliers / --min-coverage / --max-rival-ratio / "
+                          "--max-solver-apart are verification thresholds; they cannot be given "
+                          "with --no-verify")
+    return thresholds
 
 
 def _pnp_overrides(params: dict) -> dict:
@@ -221,7 +233,7 @@ def _benchmark_scene(ctx: typer.Context, thresholds: dict) -> None:
     for res in run_dataset(p["dataset"], p["scene"], p["root"], p["route"], p["workdir"],
                            matcher=p["matcher"], matcher_options=options, topk=p["topk"],
                            pnp_overrides=_pnp_overrides(p),
-                           verify=_rule(p, thresholds, adapted=_adapted(p["weights"], None)),
+                           verify=_rule(p, thresholds, adapted=_adapted(p["weights"])),
                            detector=p["detector"], console=console):
         console.print(f"{localized(res.results)} → {res.poses}")
 
@@ -267,7 +279,7 @@ def _whole_run(ctx: typer.Context, thresholds: dict) -> None:
     conf = RunConfig(matcher=p["matcher"], topk=p["topk"] or layout.TOPK,
                      pnp=configure("default", _pnp_overrides(p)), units=p["units"],
                      matcher_options=matcher_options(p["matcher"], p),
-                     verify=_rule(p, thresholds, _adapted(p["weights"], p["adapt_minutes"])),
+                     verify_changes={"enabled": p["verify"], **thresholds}, adapt=p["adapt"],
                      adapt_minutes=p["adapt_minutes"], detector=p["detector"])
     out = run(p["workdir"], p["images"], p["sfm"], p["queries"], p["holdout"] or [],
               p["pairs_path"], p["gt"], conf, console=console)
@@ -275,11 +287,8 @@ def _whole_run(ctx: typer.Context, thresholds: dict) -> None:
     console.print(f"report: {out.report}")
 
 
-def _adapted(weights: Path | None, adapt_minutes: float | None) -> bool:
-    """Whether the poses come from scene-adapted weights (they verify with their own rule):
-    adapted in this run, or given as --weights."""
-    if adapt_minutes is not None:
-        return True
+def _adapted(weights: Path | None) -> bool:
+    """Whether --weights were adapted to a map (their poses verify with their own rule)."""
     if weights is not None and weights.is_file():
         from ..model import read_adaptation
 

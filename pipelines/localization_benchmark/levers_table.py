@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dgcloc.benchmark_records import THRESHOLDS, RunRecord, within
+from dgcloc.verification import default_for
 
 sys.path.insert(0, str(Path(__file__).parent))  # the sibling script, run from anywhere
 from tune_verification import MARGINS, Poses, choose, group_of, validation_runs  # noqa: E402
@@ -51,13 +52,17 @@ def held_out_accepted(poses: Poses, margin: float = MARGINS[0]) -> np.ndarray:
     return accepted
 
 
-def lever_rows(runs: Sequence[RunRecord]) -> list[LeverRow]:
+def lever_rows(runs: Sequence[RunRecord], shipped_rules: bool = False) -> list[LeverRow]:
+    """One row per label and solver; ``shipped_rules``: verified with each label's default rule
+    (``verification.default_for``) instead of held-out rules (too few scenes to hold one out)."""
     rows = []
     for label in sorted({group_of(r.matcher) for r in runs}):
         group = [r for r in runs if group_of(r.matcher) == label]
         poses = Poses.of(group)
+        if shipped_rules:
+            accepted = poses.accepted(default_for(label))
         # the smallest margin whose held-out rules accept no wrong pose, as tune() picks it
-        for margin in MARGINS:
+        for margin in () if shipped_rules else MARGINS:
             accepted = held_out_accepted(poses, margin)
             if not np.any(accepted & ~poses.right):
                 break
@@ -87,10 +92,10 @@ def common_queries(runs: Sequence[RunRecord]) -> list[RunRecord]:
     return [r for r in runs if r.queries]
 
 
-def markdown(rows: Sequence[LeverRow]) -> str:
+def markdown(rows: Sequence[LeverRow], rule: str = "held-out rule") -> str:
     (t1, r1), (t5, r5) = THRESHOLDS[0], THRESHOLDS[1]
     lines = [f"| label | solver | queries | every pose ({t1:.0%}, {r1:g}°) | every pose "
-             f"({t5:.0%}, {r5:g}°) | verified ({t1:.0%}, {r1:g}°), held-out rule | wrong "
+             f"({t5:.0%}, {r5:g}°) | verified ({t1:.0%}, {r1:g}°), {rule} | wrong "
              "accepted | s / query |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.label} | {r.solver} | {r.queries} | {r.recall_every[0]:.1%} | "
@@ -103,6 +108,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("records", type=Path, nargs="+", help="benchmark records.json files")
     parser.add_argument("--label", action="append", default=[], help="only these labels")
+    parser.add_argument("--shipped-rules", action="store_true",
+                        help="verify with each label's default rule, not held-out rules")
     args = parser.parse_args()
     runs = validation_runs(args.records)
     if args.label:
@@ -110,7 +117,8 @@ def main() -> None:
     runs = common_queries(runs)
     print(f"validation scenes: {', '.join(sorted({r.scene for r in runs}))}; the queries every "
           "label has")
-    print(markdown(lever_rows(runs)))
+    print(markdown(lever_rows(runs, args.shipped_rules),
+                   "shipped rule" if args.shipped_rules else "held-out rule"))
 
 
 if __name__ == "__main__":
