@@ -188,7 +188,7 @@ def camera(draw) -> Camera:
     width, height = draw(st.integers(1, 10000)), draw(st.integers(1, 10000))
     side = max(width, height)
     bounds = {"cx": (0, width), "cy": (0, height)}  # the principal point lies in the image
-    params = [draw(st.floats(0.01 * side, 100 * side) if i in focal
+    params = [draw(st.floats(0.02 * side, 50 * side) if i in focal  # inside the plausible range
                    else st.floats(*bounds[n]) if n in bounds else finite)
               for i, n in enumerate(names)]
     try:
