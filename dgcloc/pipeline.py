@@ -48,7 +48,7 @@ from .provenance import (
     fingerprint,
     read_h5_file,
 )
-from .report import JSON_NAME, print_report, write_report
+from .report import JSON_NAME, load_report, print_report, write_report
 from .scene_map import SceneMap
 from .verification import VerifyConfig, default_for
 
@@ -390,9 +390,9 @@ def refuse_other_run(workdir: Path, conf: RunConfig) -> None:
     report = workdir / JSON_NAME
     if report.is_file():
         try:
-            extra = json.loads(report.read_text()).get("extra", {})
-        except (OSError, ValueError, AttributeError):
-            extra = {}
+            extra = load_report(report).get("extra") or {}
+        except DgclocError:
+            extra = {}  # not a report we wrote: the run replaces it as before
         held = (extra.get("matcher"), extra.get("detector", "sift"))
         if held[0] is not None and held != (conf.matcher, conf.detector):
             raise DgclocError(f"holds the whole run of {held[0]} on {held[1]} keypoints "

@@ -258,24 +258,35 @@ def test_a_scene_name_is_enough_or_says_what_is_missing(data_root):
                        data_root / "cambridge", "DGCLOC_DATA")
 
 
-def test_whole_scene_run_imports_no_torch_and_writes_to_the_default_folder(data_root):
-    """Through the console entry point: `dgcloc --help`, `dgcloc data triangulate --scene
-    stairs` (the SfM model the shared sample lacks), then `dgcloc localize --scene stairs`
-    (7Scenes found from the scene name, data from $DGCLOC_DATA, outputs in
-    outputs/7scenes/stairs of the current folder) with sift-nn, never importing torch."""
+def run_commands_in_one_process(argvs: list[list[str]], after_each: str = "",
+                                after_all: str = "", timeout: int = 120):
+    """``dgcloc ARGV`` for each of ``argvs`` through the console entry point, in one fresh
+    process (what each imported stays in ``sys.modules``); each must exit 0. ``after_each`` /
+    ``after_all`` are Python lines checked after each command / after the last."""
     script = (
         "import sys\n"
         "from dgcloc.cli import main\n"
-        "for argv in (['--help'], ['data', 'triangulate', '--scene', 'stairs'],\n"
-        "             ['localize', '--scene', 'stairs', '--matcher', 'sift-nn']):\n"
+        f"for argv in {argvs!r}:\n"
         "    sys.argv = ['dgcloc', *argv]\n"
         "    try:\n"
         "        main()\n"
         "    except SystemExit as stop:\n"
         "        assert stop.code in (0, None), f'{argv}: exit {stop.code}'\n"
-        "    assert 'torch' not in sys.modules, f'{argv}: torch imported'\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300)
+        + "".join(f"    {line}\n" for line in after_each.splitlines())
+        + "".join(f"{line}\n" for line in after_all.splitlines()))
+    return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_whole_scene_run_imports_no_torch_and_writes_to_the_default_folder(data_root):
+    """Through the console entry point: `dgcloc --help`, `dgcloc data triangulate --scene
+    stairs` (the SfM model the shared sample lacks), then `dgcloc localize --scene stairs`
+    (7Scenes found from the scene name, data from $DGCLOC_DATA, outputs in
+    outputs/7scenes/stairs of the current folder) with sift-nn, never importing torch."""
+    proc = run_commands_in_one_process(
+        [["--help"], ["data", "triangulate", "--scene", "stairs"],
+         ["localize", "--scene", "stairs", "--matcher", "sift-nn"]],
+        after_each="assert 'torch' not in sys.modules, f'{argv}: torch imported'", timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = Path("outputs/7scenes/stairs")
     for name in ("features.h5", "map.h5", "matches-sift-nn.h5", "poses_log.json", "report.json"):
@@ -293,19 +304,11 @@ def test_whole_scene_run_imports_no_torch_and_writes_to_the_default_folder(data_
 def test_help_imports_only_what_it_parses():
     """`dgcloc --help` and a command's help load the CLI and nothing it does not print: no
     numpy, scipy, pycolmap, h5py or torch (docs/performance.md times it)."""
-    script = (
-        "import sys\n"
-        "from dgcloc.cli import main\n"
-        "for argv in (['--help'], ['localize', '--help'], ['adapt', '--help']):\n"
-        "    sys.argv = ['dgcloc', *argv]\n"
-        "    try:\n"
-        "        main()\n"
-        "    except SystemExit as stop:\n"
-        "        assert stop.code in (0, None), f'{argv}: exit {stop.code}'\n"
-        "heavy = {'numpy', 'scipy', 'pycolmap', 'h5py', 'torch', 'cv2'} & set(sys.modules)\n"
-        "assert not heavy, f'imported for help: {sorted(heavy)}'\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=120)
+    proc = run_commands_in_one_process(
+        [["--help"], ["localize", "--help"], ["adapt", "--help"]],
+        after_all="heavy = {'numpy', 'scipy', 'pycolmap', 'h5py', 'torch', 'cv2'} & "
+                  "set(sys.modules)\nassert not heavy, f'imported for help: {sorted(heavy)}'",
+        timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
