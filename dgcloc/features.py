@@ -109,7 +109,7 @@ def _declared_size(data: bytes) -> tuple[int, int] | None:
     except Image.DecompressionBombError as err:  # Pillow says the size it refused
         found = re.search(r"\((\d+) pixels\)", str(err))
         pixels = int(found.group(1)) if found else Image.MAX_IMAGE_PIXELS * 2 + 1
-        return pixels, 1
+        return pixels, 1  # the count is all Pillow says: refused as too many pixels
     except Exception:  # not an image Pillow knows: OpenCV's decoder has the last word
         return None
 

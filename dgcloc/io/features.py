@@ -96,14 +96,13 @@ def read_features_many(
         return {name: _read_group(fd, path, name, with_descriptors) for name in names}
 
 
-def _array(grp: h5py.Group, key: str, path: Path, name: str, shape: tuple,
-           kind: type = np.number) -> np.ndarray:
-    """``grp[key]`` checked against its expected shape (None: any length) and kind, so a
+def _array(grp: h5py.Group, key: str, path: Path, name: str, shape: tuple) -> np.ndarray:
+    """``grp[key]`` checked to be numbers of the expected shape (None: any length), so a
     corrupt or foreign file is one line naming it, not a traceback in a later stage."""
     data = grp[key][()]
-    fits = (data.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, data.shape,
-                                                                           strict=True)))
-    if not fits or not np.issubdtype(data.dtype, kind):
+    fits = data.ndim == len(shape) and all(s in (None, d)
+                                           for s, d in zip(shape, data.shape, strict=True))
+    if not fits or not np.issubdtype(data.dtype, np.number):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise DgclocError(f"corrupt features of {name!r}: {key} is {data.dtype} of shape "
                           f"{data.shape}, expected numbers of shape {want}", path)
