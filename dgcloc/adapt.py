@@ -16,8 +16,9 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 
@@ -26,14 +27,13 @@ from .io.atomic import check_output, write_text_atomic
 from .layout import DEFAULT_WEIGHTS
 from .options import (
     COUNT,
-    NON_NEGATIVE_INT,
-    POSITIVE,
-    UNIT_INTERVAL,
     Bounds,
     bounded,
     check_fields,
-    check_number,
 )
+
+if TYPE_CHECKING:
+    from .training.config import TrainConfig
 
 
 class NoSamplesError(DgclocError):
@@ -44,9 +44,27 @@ class NoSamplesError(DgclocError):
 MINUTES = Bounds(low=0, high=7 * 24 * 60, low_open=True)
 STEPS = Bounds(low=1, high=10_000_000, integer=True)
 MAX_PAIRS_PER_IMAGE = 10  # the pair selection keeps at most 10 covisible partners per image
-# Not part of a run's identity (the start weights enter by content): a larger budget continues
-# the same run where it stopped.
-NOT_IDENTITY = ("weights", "minutes", "steps", "checkpoint_every", "threads")
+# The optimisation of an adaptation: the TrainConfig fields it sets (docs/model_card.md, "Scene
+# adaptation", says how they were chosen on the validation scenes: 3e-4 beat 1e-4 by one query).
+# Outlier ratios are drawn per sample and epoch (spec §1.7).
+RECIPE = {"loss": "balanced", "lr": 3e-4, "batch_size": 8, "outlier_rate": (0.5, 1.0),
+          "freeze": [], "seed": 0, "checkpoint_every": 5}
+# TrainConfig fields each adaptation run sets itself (its samples, start and budget).
+RUN_FIELDS = ("output", "train_caches", "init_weights", "epochs", "max_steps", "max_minutes")
+# Not part of a run's identity: they change how often it saves and how fast it runs, not what
+# it learns (the budget is not either: a larger one continues the same run where it stopped).
+NOT_IDENTITY = ("checkpoint_every", "num_threads")
+
+
+def recipe(**changes) -> TrainConfig:
+    """The adaptation's training configuration, with ``changes`` (TrainConfig fields) on top."""
+    from .training.config import TrainConfig
+
+    run_set = sorted(set(changes) & set(RUN_FIELDS))
+    if run_set:
+        raise DgclocError(f"an adaptation sets {', '.join(run_set)} itself (from its map, start "
+                          "weights and budget)")
+    return TrainConfig(**{**RECIPE, **changes})
 
 
 # The budget of an adaptation (the best of 2, 5 and 10 minutes on the validation scenes,
@@ -65,37 +83,31 @@ def adapts_by_default(num_db_images: int) -> bool:
 
 @dataclass(frozen=True)
 class AdaptConfig:
-    """The adaptation recipe (docs/model_card.md, "Scene adaptation", says how it was chosen)."""
+    """An adaptation: where it starts, its budget, its samples, and how it trains (``train``,
+    the trainer's own configuration: :func:`recipe` and its changes)."""
 
     weights: Path | None = None  # start from these; None: the shipped weights
     minutes: float | None = bounded(DEFAULT_MINUTES, MINUTES, "--minutes")
     steps: int | None = bounded(None, STEPS, "--steps")  # given: the budget is in steps
-    # chosen on the validation scenes (docs/model_card.md): 3e-4 beat 1e-4 by one query
-    lr: float = bounded(3e-4, POSITIVE, "--lr")
-    batch_size: int = bounded(8, COUNT, "--batch-size")
-    # drawn per sample and epoch (spec §1.7); None: natural ratios, the pairs as they are
-    outlier_rate: tuple[float, float] | None = (0.5, 1.0)
-    loss: str = "balanced"  # OT loss, dgcloc.model.losses.OT_LOSSES
-    freeze: tuple[str, ...] = ()  # modules kept fixed, e.g. ("pos_encoder", "color_encoder")
     pairs_per_image: int = bounded(3, COUNT, "--pairs-per-image")
-    seed: int = bounded(0, NON_NEGATIVE_INT, "--seed")
-    checkpoint_every: int = bounded(5, COUNT, "--checkpoint-every")
-    # CPU threads (None: torch's default). One thread makes a run bit-reproducible, a resumed
-    # one included; with more, parallel reductions agree to float rounding only.
-    threads: int | None = bounded(None, COUNT, "--threads")
+    train: TrainConfig = field(default_factory=recipe)
 
     def __post_init__(self) -> None:
         check_fields(self)
-        if self.outlier_rate is not None:
-            low, high = self.outlier_rate
-            for value in (low, high):
-                check_number("--outlier-rate", value, UNIT_INTERVAL)
-            if low > high:
-                raise DgclocError(f"--outlier-rate must be low,high with low ≤ high, got "
-                                  f"{low},{high}")
         if self.pairs_per_image > MAX_PAIRS_PER_IMAGE:
             raise DgclocError(f"--pairs-per-image must be at most {MAX_PAIRS_PER_IMAGE}, got "
                               f"{self.pairs_per_image}")
+
+    def identity(self) -> dict:
+        """What the run learns from besides its map and start weights: the samples and every
+        training setting but those of :data:`NOT_IDENTITY` and those each run sets."""
+        train = {k: v for k, v in asdict(self.train).items()
+                 if k not in RUN_FIELDS + NOT_IDENTITY}
+        defaults = asdict(type(self.train)())
+        # the recipe's fields always, another field only where it was changed: adaptations
+        # made before the recipe moved into TrainConfig keep their identity
+        return {"pairs_per_image": self.pairs_per_image,
+                **{k: v for k, v in train.items() if k in RECIPE or v != defaults[k]}}
 
     def start_weights(self) -> Path:
         path = Path(self.weights) if self.weights is not None else DEFAULT_WEIGHTS
@@ -133,12 +145,12 @@ def build_samples(images: Path, sfm: Path, cache: Path, conf: AdaptConfig,
 
     scene = SfmScene.from_colmap(sfm, images, exclude=holdout)
     source = SfmSource([scene], SfmSampleConfig(
-        min_partners=1, db_per_query=conf.pairs_per_image, pair_seed=conf.seed))
+        min_partners=1, db_per_query=conf.pairs_per_image, pair_seed=conf.train.seed))
     if len(source) == 0:
         raise DgclocError(f"no two of the map's {len(scene.views)} database images share "
                           "enough points (35 % of one's points) to make a training sample",
                           sfm)
-    return (build_cache(source, cache, seed=conf.seed, progress=progress),
+    return (build_cache(source, cache, seed=conf.train.seed, progress=progress),
             sorted(v.name for v in scene.views))
 
 
@@ -150,7 +162,7 @@ def run_id(images: Path, sfm: Path, conf: AdaptConfig, holdout: Sequence[str] = 
 
     return fingerprint(model=model_digest(sfm), images=Path(images).resolve().as_posix(),
                        holdout=sorted(holdout), start=file_digest(conf.start_weights()),
-                       recipe={k: v for k, v in asdict(conf).items() if k not in NOT_IDENTITY})
+                       recipe=conf.identity())
 
 
 RECORD_SUFFIXES = (".json", ".md", ".png")  # written beside the weights
@@ -191,7 +203,7 @@ def main(
     images: Path,
     sfm: Path,
     output: Path,
-    conf: AdaptConfig = AdaptConfig(),
+    conf: AdaptConfig | None = None,
     holdout: Sequence[str] = (),
     workdir: Path | None = None,
     progress: bool = True,
@@ -210,10 +222,10 @@ def main(
     from .provenance import file_digest
     from .scene_map import model_digest
     from .training.cache_format import SampleCache
-    from .training.config import TrainConfig
     from .training.trainer import Trainer
 
     console = console or Console()
+    conf = conf or AdaptConfig()
     output = check_outputs(output, conf)
     workdir = Path(workdir) if workdir is not None else output.with_name(f"{output.stem}_adapt")
     start = conf.start_weights()
@@ -231,13 +243,11 @@ def main(
     if n_samples == 0:
         raise NoSamplesError("the map gives no training sample: its database images tie too "
                              "few 3D points to their keypoints", sfm)
-    train = TrainConfig(
-        output=str(run_dir), train_caches=[str(cache)], init_weights=str(start),
-        freeze=list(conf.freeze), loss=conf.loss, lr=conf.lr,
-        batch_size=min(conf.batch_size, n_samples),  # a small map: every sample each step
-        epochs=1_000_000, max_steps=conf.steps, max_minutes=conf.minutes if conf.steps is None
-        else None, seed=conf.seed, outlier_rate=conf.outlier_rate,
-        checkpoint_every=conf.checkpoint_every, num_threads=conf.threads)
+    train = replace(
+        conf.train, output=str(run_dir), train_caches=[str(cache)], init_weights=str(start),
+        batch_size=min(conf.train.batch_size, n_samples),  # a small map: every sample a step
+        epochs=1_000_000, max_steps=conf.steps,
+        max_minutes=conf.minutes if conf.steps is None else None)
     threads = torch.get_num_threads()
     try:
         trainer = Trainer(train, console)  # sets the thread count asked for
@@ -265,16 +275,13 @@ def main(
 
 
 def check_recipe(conf: AdaptConfig, start: Path) -> None:
-    """The loss and the frozen modules, checked against the model before the samples are
-    built (minutes on a large map)."""
+    """The frozen modules, checked against the model before the samples are built (minutes on
+    a large map; the loss is checked by TrainConfig itself)."""
     from .model import load_matcher
-    from .model.losses import OT_LOSSES
     from .training.trainer import trainable_parameters
 
-    if conf.loss not in OT_LOSSES:
-        raise DgclocError(f"--loss must be one of {', '.join(OT_LOSSES)}, got {conf.loss!r}")
-    if conf.freeze:
-        trainable_parameters(load_matcher(start), conf.freeze)  # an unknown module: refused
+    if conf.train.freeze:
+        trainable_parameters(load_matcher(start), conf.train.freeze)  # unknown: refused
 
 
 def _check_not_past(last: Path, trainer, conf: AdaptConfig) -> None:

@@ -45,7 +45,7 @@ from .benchmark_report import write_report
 from .benchmark_scenes import Capture, select_scenes
 from .errors import DgclocError
 from .evaluation import pose_error
-from .geometry import Camera, Rigid3d, camera_center
+from .geometry import Rigid3d, camera_center
 from .io.atomic import write_text_atomic
 from .io.colmap import holdout_queries, read_model
 from .io.features import features_provenance
@@ -53,32 +53,25 @@ from .io.text import write_poses
 from .localize import localize_all
 from .log import logger
 from .options import POSITIVE, Bounds, check_number
-from .pipeline import Scene, StageFiles, matches_fresh, prepare_stages, scene_of_model
+from .pipeline import StageFiles, matches_fresh, prepare_stages
 from .pnp import PnPConfig, confs
 from .provenance import fingerprint
+from .scene import Scene, scene_of_model
 from .verification import VerifyConfig
 
 QUERY_EVERY = 5  # every 5th registered image is a query; also the number of folds
 
 
 @dataclass
-class PreparedScene:
-    """The inputs of one benchmark scene, as :func:`prepare` leaves them on disk."""
+class Fold:
+    """One fold of a capture, as :func:`prepare` leaves it on disk: the queries it holds out
+    of the reference model and, as the run engine takes it, the scene of the db images'
+    model re-triangulated without them (``scene.sfm``)."""
 
-    scene: Capture
-    fold: int
-    images: Path
-    db_model: Path
-    queries: dict[str, Camera]
-    gt: dict[str, Rigid3d]
-    db_names: list[str]
-    depth: float
-
-    def run_scene(self, progress: bool = True) -> Scene:
-        """The fold as the run engine takes it: its db images' re-triangulated model, the
-        queries held out of it and their ground truth."""
-        return scene_of_model(self.images, self.db_model, self.queries, self.gt,
-                              progress=progress)
+    capture: Capture
+    index: int
+    scene: Scene
+    depth: float  # the scene depth the errors are relative to (:func:`scene_depth`)
 
 
 def _reference(scene: Capture, shared: Path, out: Path, progress: bool) -> Path:
@@ -113,41 +106,42 @@ def scene_depth(model_dir: Path) -> float:
     return float(np.median(np.concatenate(distances)))
 
 
-def prepare(scene: Capture, shared: Path, out: Path, fold: int = 0,
-            progress: bool = True) -> PreparedScene | None:
-    """Reference model, the queries of ``fold`` and the map model re-triangulated without them
-    (cached); None when the fold holds no image."""
+def prepare(capture: Capture, shared: Path, out: Path, index: int = 0,
+            progress: bool = True) -> Fold | None:
+    """Fold ``index`` of a capture: the reference model, the fold's queries and the map model
+    re-triangulated without them (cached); None when the fold holds no image."""
     from .sfm import reference_database, triangulate
 
     out = Path(out)
-    images = scene.images(shared)
+    images = capture.images(shared)
     if not images.is_dir():
-        raise DgclocError(f"benchmark scene {scene.name!r} not found (is --shared right?)",
+        raise DgclocError(f"benchmark scene {capture.name!r} not found (is --shared right?)",
                           images)
-    reference = _reference(scene, shared, out, progress)
+    reference = _reference(capture, shared, out, progress)
     rec = read_model(reference)
     names = sorted(im.name for im in rec.images.values() if im.has_pose)
     cameras, poses = holdout_queries(reference, names, rec)
-    query_names = names[fold::QUERY_EVERY]
+    query_names = names[index::QUERY_EVERY]
     if not query_names:
         return None
     db_names = [n for n in names if n not in set(query_names)]
-    db_model = out / f"fold{fold}" / "db_model"
+    db_model = out / f"fold{index}" / "db_model"
     database = reference_database(reference)
     database = database if database.is_file() else None  # 7Scenes: no reference SfM
     stamp = fingerprint(reference=scene_map.model_digest(reference), db=db_names,
                         features="reference database" if database else "own")
-    record = out / f"fold{fold}" / "db_model.json"
+    record = out / f"fold{index}" / "db_model.json"
     if not (record.exists() and json.loads(record.read_text()).get("fingerprint") == stamp):
         triangulate(images, {n: cameras[n] for n in db_names}, {n: poses[n] for n in db_names},
                     db_model, progress=progress, database=database)
         write_text_atomic(record, json.dumps({"fingerprint": stamp, "db_images": db_names}))
-    return PreparedScene(scene, fold, images, db_model, {n: cameras[n] for n in query_names},
-                         {n: poses[n] for n in query_names}, db_names, scene_depth(db_model))
+    fold_scene = scene_of_model(images, db_model, {n: cameras[n] for n in query_names},
+                                {n: poses[n] for n in query_names}, progress=progress)
+    return Fold(capture, index, fold_scene, scene_depth(db_model))
 
 
 class DetectorInputs(NamedTuple):
-    """What one detector's runs on a prepared scene share."""
+    """What one detector's runs on a fold share."""
 
     files: StageFiles  # features, map, retrieval
     extract_s: float  # per query
@@ -162,15 +156,15 @@ def label_parts(label: str) -> tuple[str, str]:
     return base, detector or matchers.native_detector(base)
 
 
-def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
-              solvers: Sequence[str], matcher_options: dict | None = None,
-              progress: bool = True) -> list[RunRecord]:
-    """Every matcher × solver on one prepared scene; verification is recorded, not applied.
-    Each detector has its own features, map (re-triangulated for learned keypoints) and
+def run_fold(fold: Fold, out: Path, matcher_names: Sequence[str],
+             solvers: Sequence[str], matcher_options: dict | None = None,
+             progress: bool = True) -> list[RunRecord]:
+    """Every matcher × solver on one fold; verification is recorded, not applied. Each
+    detector has its own features, map (re-triangulated for learned keypoints) and
     retrieval; SIFT's files keep their names."""
     out = Path(out)
-    topk = min(layout.TOPK, len(prepared.db_names))
-    scene = prepared.run_scene(progress)
+    scene = fold.scene
+    topk = min(layout.TOPK, len(scene.db_names))
     stages: dict[str, DetectorInputs] = {}
 
     def inputs(detector: str) -> DetectorInputs:
@@ -179,7 +173,7 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
                                    suffix="" if detector == "sift" else f"-{detector}")
             info = stage.smap.info(stage.map_path)
             stages[detector] = DetectorInputs(
-                stage, query_extract_time(prepared, stage.features, detector),
+                stage, query_extract_time(scene, stage.features, detector),
                 info["file_mb"], info["descriptor_map_mb"])
         return stages[detector]
 
@@ -191,33 +185,33 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
         feature_path, smap = stage.files.features, stage.files.smap
         matcher = matchers.create(base, **(matcher_options or {}).get(name, {}))
         matches_path = out / f"matches-{name}.h5"
-        lists = stage.files.lists(topk, prepared.queries)
+        lists = stage.files.lists(topk, scene.queries)
         timing = out / f"matches-{name}.time.json"
-        if not matches_fresh(stage.files, matcher, topk, prepared.queries, matches_path) \
+        if not matches_fresh(stage.files, matcher, topk, scene.queries, matches_path) \
                 or not timing.exists():
-            warm_up = out / f"matches-{name}-warmup.h5"  # weights loaded, kernels prepared
-            first = dict(list(prepared.queries.items())[:1])
+            warm_up = out / f"matches-{name}-warmup.h5"  # weights loaded, kernels fold
+            first = dict(list(scene.queries.items())[:1])
             match_stage.main(feature_path, smap, lists, first, warm_up, matcher, topk,
                              progress=False)
             warm_up.unlink()
             start = time.perf_counter()
-            match_stage.main(feature_path, smap, lists, prepared.queries, matches_path,
+            match_stage.main(feature_path, smap, lists, scene.queries, matches_path,
                              matcher, topk, progress=progress)
             write_text_atomic(timing, json.dumps(
-                {"per_query_s": (time.perf_counter() - start) / len(prepared.queries)}))
+                {"per_query_s": (time.perf_counter() - start) / len(scene.queries)}))
         match_time = json.loads(timing.read_text())["per_query_s"]
         for solver in solvers:
             pnp = replace(confs["default"], solver=solver)
-            results, _ = localize_all(feature_path, smap, matches_path, prepared.queries, pnp,
+            results, _ = localize_all(feature_path, smap, matches_path, scene.queries, pnp,
                                       progress=False, verify=VerifyConfig(enabled=False))
             write_poses(out / f"poses-{name}-{solver}.txt",
                         {r.name: r.estimate for r in results if r.estimate is not None})
-            run = RunRecord(prepared.scene.name, prepared.scene.split, name, solver,
-                            prepared.depth)  # one fold; merge_folds joins them
+            run = RunRecord(fold.capture.name, fold.capture.split, name, solver,
+                            fold.depth)  # one fold; merge_folds joins them
             for r in results:
-                err = pose_error(r.name, r.estimate, prepared.gt[r.name])
+                err = pose_error(r.name, r.estimate, scene.gt[r.name])
                 run.queries.append(QueryRecord(
-                    r.name, r.estimate is not None, err.center_error / prepared.depth,
+                    r.name, r.estimate is not None, err.center_error / fold.depth,
                     err.rotation_deg,
                     None if r.verification is None else r.verification.to_dict(),
                     r.num_matches, match_time + r.time_s, stage.extract_s,
@@ -226,7 +220,7 @@ def run_scene(prepared: PreparedScene, out: Path, matcher_names: Sequence[str],
     return records
 
 
-def query_extract_time(prepared: PreparedScene, feature_path: Path, detector: str) -> float:
+def query_extract_time(scene: Scene, feature_path: Path, detector: str) -> float:
     """Seconds per query to extract its features, as a user's query would be: the queries
     alone, into a scratch file, after one untimed run that loads the detector. Cached beside
     ``feature_path`` (``.time.json``) for that file's fingerprint."""
@@ -235,14 +229,14 @@ def query_extract_time(prepared: PreparedScene, feature_path: Path, detector: st
     cached = json.loads(timing.read_text()) if timing.exists() else {}
     if cached.get("features") != features:
         scratch = feature_path.with_name(f"{feature_path.stem}-timing.h5")
-        queries = sorted(prepared.queries)
-        extract_stage.main(prepared.images, scratch, queries[:1], detector, overwrite=True,
+        queries = sorted(scene.queries)
+        extract_stage.main(scene.images, scratch, queries[:1], detector, overwrite=True,
                            progress=False)  # the detector loaded and run once, untimed
         start = time.perf_counter()
-        extract_stage.main(prepared.images, scratch, queries, detector, overwrite=True,
+        extract_stage.main(scene.images, scratch, queries, detector, overwrite=True,
                            progress=False)
         cached = {"features": features,
-                  "extract_per_query_s": (time.perf_counter() - start) / len(prepared.queries)}
+                  "extract_per_query_s": (time.perf_counter() - start) / len(scene.queries)}
         scratch.unlink()
         write_text_atomic(timing, json.dumps(cached))
     return cached["extract_per_query_s"]
@@ -266,7 +260,7 @@ def adapted_label(budget: dict) -> str:
     return f"dgcgnn+adapt{budget['steps']}steps"
 
 
-def adapted_matchers(prepared: PreparedScene, out: Path, budgets: Sequence[dict],
+def adapted_matchers(fold: Fold, out: Path, budgets: Sequence[dict],
                      recipe: AdaptConfig, progress: bool = True) -> dict[str, dict]:
     """DGC-GNN adapted to the fold's map (its db images only) for each budget, one run
     continued from budget to budget: label → matcher options."""
@@ -277,13 +271,13 @@ def adapted_matchers(prepared: PreparedScene, out: Path, budgets: Sequence[dict]
         label = adapted_label(budget)
         weights = out / f"adapted-{label.split('+adapt')[1]}.pt"
         try:
-            adapt.main(prepared.images, prepared.db_model, weights,
+            adapt.main(fold.scene.images, fold.scene.sfm, weights,
                        replace(recipe, minutes=budget.get("minutes"), steps=budget.get("steps")),
                        workdir=out / "adapt", progress=progress)
         except adapt.NoSamplesError as err:
             # Nothing to adapt on (e.g. stairs' maps of ~20 points): the adapted run is the
             # start weights, so every scene keeps its queries in the comparison.
-            logger.warning(f"{prepared.scene.name} fold {prepared.fold}: {err}; the adapted "
+            logger.warning(f"{fold.capture.name} fold {fold.index}: {err}; the adapted "
                            "run uses the start weights")
             weights = recipe.start_weights()
         options[label] = {"weights": weights}
@@ -310,7 +304,7 @@ def main(
 
     ``adapt_minutes`` adds DGC-GNN adapted to each fold's map (``dgcloc adapt``) for each of
     these budgets, as the matchers ``dgcgnn+adapt<N>min`` (``adapt_steps``: budgets in steps,
-    ``dgcgnn+adapt<N>steps``). The prepared scenes (reference SfM, fold maps) live in
+    ``dgcgnn+adapt<N>steps``). The fold scenes (reference SfM, fold maps) live in
     ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
     for name in matcher_names:  # unknown matchers, detectors and mismatches: refused now
@@ -336,18 +330,18 @@ def main(
     scene_cache = Path(scene_cache) if scene_cache is not None else output / "scenes"
     records: list[RunRecord] = []
     for scene in select_scenes(scene_names, split):
-        for fold in range(folds):
-            prepared = prepare(scene, shared, scene_cache / scene.name, fold, progress)
-            if prepared is None:
+        for index in range(folds):
+            fold = prepare(scene, shared, scene_cache / scene.name, index, progress)
+            if fold is None:
                 continue
-            n_q, n_db = len(prepared.queries), len(prepared.db_names)
-            console.print(f"[bold]{scene.name}[/] ({scene.split}) fold {fold}: "
+            n_q, n_db = len(fold.scene.queries), len(fold.scene.db_names)
+            console.print(f"[bold]{scene.name}[/] ({scene.split}) fold {index}: "
                           f"{n_q} {'query' if n_q == 1 else 'queries'}, {n_db} db images, "
-                          f"depth {prepared.depth:.3g}")
-            run_dir = output / "runs" / scene.name / f"fold{fold}"
-            adapted = adapted_matchers(prepared, run_dir, budgets,
+                          f"depth {fold.depth:.3g}")
+            run_dir = output / "runs" / scene.name / f"fold{index}"
+            adapted = adapted_matchers(fold, run_dir, budgets,
                                        adapt_recipe or AdaptConfig(), progress) if budgets else {}
-            records += run_scene(prepared, run_dir, [*matcher_names, *adapted], solvers,
-                                 {**(matcher_options or {}), **adapted}, progress)
+            records += run_fold(fold, run_dir, [*matcher_names, *adapted], solvers,
+                                {**(matcher_options or {}), **adapted}, progress)
             save_records(output / "records.json", records)
     return write_report(merge_folds(records), output, console=console)

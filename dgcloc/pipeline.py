@@ -18,12 +18,10 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-import pycolmap
 from rich.console import Console
 
 from . import features as extract_stage
@@ -31,7 +29,7 @@ from . import layout, matchers, scene_map
 from . import match as match_stage
 from . import pairs as pairs_stage
 from .errors import DgclocError
-from .evaluation import DEFAULT_THRESHOLDS, check_gt_coverage, evaluate_poses
+from .evaluation import check_gt_coverage, evaluate_poses
 from .geometry import Camera, Rigid3d
 from .io.atomic import write_text_atomic
 from .io.colmap import holdout_queries, read_model
@@ -49,11 +47,9 @@ from .provenance import (
     read_h5_file,
 )
 from .report import JSON_NAME, load_report, print_report, write_report
+from .scene import Scene, scene_of_model
 from .scene_map import SceneMap
 from .verification import VerifyConfig, default_for
-
-if TYPE_CHECKING:
-    from .datasets.base import SceneInputs
 
 
 @dataclass
@@ -135,55 +131,6 @@ def write_holdout_queries(model_dir: Path, names: Sequence[str], folder: Path) -
     write_query_list(queries, cameras)
     write_poses(gt_path, gt)
     return queries, gt_path
-
-
-@dataclass
-class Scene:
-    """What one run localizes: images, db images, queries, and how the map is built.
-
-    ``map_settings`` is everything the map depends on besides the features (the model's
-    content, the held-out images, ...): with the features' fingerprint it is the map's
-    provenance, which decides whether an existing ``map.h5`` is reused.
-    """
-
-    images: Path
-    db_names: list[str]
-    queries: dict[str, Camera]
-    build_map: Callable[[Path], SceneMap]  # features.h5 -> SceneMap (not yet saved)
-    map_settings: dict
-    gt: dict[str, Rigid3d] = field(default_factory=dict)
-    pairs: dict[str, list[str]] | None = None
-    thresholds: tuple = DEFAULT_THRESHOLDS
-    notes: list[str] = field(default_factory=list)
-    sfm: Path | None = None  # the database images' COLMAP model, when the map comes from one
-    holdout: list[str] = field(default_factory=list)  # images of ``sfm`` that are queries
-
-
-def scene_of_model(
-    images: Path,
-    sfm: Path,
-    queries: Mapping[str, Camera],
-    gt: Mapping[str, Rigid3d] | None = None,
-    holdout: Sequence[str] = (),
-    model: pycolmap.Reconstruction | None = None,
-    progress: bool = True,
-) -> Scene:
-    """The scene of a COLMAP model's registered images but ``holdout``: its map is the
-    model's points tied to the run's keypoints (re-triangulated on learned ones)."""
-    model = model if model is not None else read_model(sfm)
-    holdout = list(holdout)
-    db_names = sorted(im.name for im in model.images.values() if im.has_pose)
-    db_names = [n for n in db_names if n not in set(holdout)]
-
-    def build(feature_path: Path) -> SceneMap:
-        smap = scene_map.map_of_model(model, feature_path, holdout, Path(feature_path).parent,
-                                      progress)
-        scene_map.check_not_empty(smap, sfm, holdout)
-        return smap
-
-    return Scene(images=Path(images), db_names=db_names, queries=dict(queries),
-                 build_map=build, map_settings=scene_map.map_settings(sfm, holdout),
-                 gt=dict(gt or {}), sfm=Path(sfm), holdout=holdout)
 
 
 def run(
@@ -446,25 +393,8 @@ def adapted_weights(scene: Scene, workdir: Path, map_fingerprint: str, minutes: 
     return weights
 
 
-def scene_from_dataset(inputs) -> Scene:
-    """A :class:`Scene` from :func:`dgcloc.datasets.prepare_scene`'s inputs."""
-    settings = {"dataset": inputs.dataset, "scene": inputs.scene, "route": inputs.route,
-                "images": Path(inputs.images).resolve().as_posix(),
-                "db_images": fingerprint(names=sorted(inputs.db_names)),
-                "map_version": scene_map.MAP_VERSION}
-    if inputs.sfm is not None:
-        settings["model"] = scene_map.model_digest(inputs.sfm)
-    notes = [*([inputs.protocol.notes] if inputs.protocol.notes else []), *inputs.notes]
-    return Scene(
-        images=Path(inputs.images), db_names=list(inputs.db_names), queries=inputs.queries,
-        build_map=inputs.build_map, map_settings=settings, gt=inputs.gt, pairs=inputs.pairs,
-        thresholds=tuple(inputs.protocol.thresholds),
-        notes=[f"protocol: {inputs.protocol.name}", *notes], sfm=inputs.sfm,
-    )
-
-
 def run_benchmark_scene(
-    inputs: SceneInputs,
+    scene: Scene,
     workdir: Path,
     *,
     matcher: str = "sift-nn",
@@ -476,24 +406,27 @@ def run_benchmark_scene(
     progress: bool = True,
     console: Console | None = None,
 ) -> RunOutputs:
-    """One benchmark scene (:func:`dgcloc.datasets.prepare_scene`'s inputs) under its
-    protocol: the protocol's top-k and PnP preset, with the options the user gave on top, so
-    the numbers are the protocol's unless asked otherwise. ``detector`` as in
-    :class:`RunConfig`; the sfm route re-triangulates the model on learned keypoints."""
+    """One dataset scene (:func:`dgcloc.datasets.prepare_scene`) under its protocol: the
+    protocol's top-k and PnP preset, with the options the user gave on top, so the numbers
+    are the protocol's unless asked otherwise. ``detector`` as in :class:`RunConfig`; the
+    sfm route re-triangulates the model on learned keypoints."""
     console = console or Console()
-    protocol = inputs.protocol
+    protocol = scene.protocol
+    if protocol is None:
+        raise DgclocError("a benchmark run needs a dataset scene (dgcloc.datasets."
+                          "prepare_scene), whose protocol it follows")
     conf = RunConfig(matcher=matcher, matcher_options=dict(matcher_options or {}),
                      topk=topk if topk is not None else protocol.topk,
-                     pnp=configure(protocol.pnp, pnp_overrides), units=inputs.units,
+                     pnp=configure(protocol.pnp, pnp_overrides), units=scene.units,
                      verify=verify, detector=detector,
                      adapt=False)  # a paper's protocol is zero-shot, so numbers compare
-    console.print(f"[bold]{inputs.dataset} / {inputs.scene}[/] ({protocol.name}, route "
-                  f"{inputs.route}, {conf.detector} keypoints)")
-    scene = scene_from_dataset(inputs)
-    scene.notes.append(f"keypoints: {conf.detector}, at most {conf.max_keypoints} "
-                       f"(the protocol's published numbers: {protocol.detector})")
+    console.print(f"[bold]{scene.dataset} / {scene.name}[/] ({protocol.name}, route "
+                  f"{scene.route}, {conf.detector} keypoints)")
+    scene = replace(scene, notes=[
+        *scene.notes, f"keypoints: {conf.detector}, at most {conf.max_keypoints} "
+                      f"(the protocol's published numbers: {protocol.detector})"])
     return run_scene(scene, workdir, conf,
-                     title=f"{inputs.dataset} {inputs.scene} ({matcher}, {protocol.name})",
+                     title=f"{scene.dataset} {scene.name} ({matcher}, {protocol.name})",
                      progress=progress, console=console)
 
 
@@ -542,9 +475,9 @@ def run_dataset(
         else:
             out = workdir if len(scenes) == 1 else workdir / name
         with explain_missing_data(dataset, root, name, route, console):
-            inputs = prepare_scene(dataset, name, root, out, route)
+            dataset_scene = prepare_scene(dataset, name, root, out, route)
         outputs.append(run_benchmark_scene(
-            inputs, out, matcher=matcher, matcher_options=matcher_options, topk=topk,
+            dataset_scene, out, matcher=matcher, matcher_options=matcher_options, topk=topk,
             pnp_overrides=pnp_overrides, verify=verify, detector=detector, progress=progress,
             console=console))
     return outputs

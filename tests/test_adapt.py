@@ -17,7 +17,8 @@ from dgcloc.scene_map import model_digest
 from dgcloc.training.cache_format import read_samples
 from dgcloc.verification import default_for
 
-RECIPE = adapt.AdaptConfig(batch_size=1, pairs_per_image=1, checkpoint_every=1, threads=1)
+RECIPE = adapt.AdaptConfig(pairs_per_image=1, train=adapt.recipe(batch_size=1, checkpoint_every=1,
+                                                                 num_threads=1))
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def test_budget_resume_and_loading(maupertuis, tmp_path, caplog):
     images, sfm = maupertuis
     # A budget of 60 ms: the first step already spends it, so training stops there.
     timed = adapt.main(images, sfm, tmp_path / "timed.pt", adapt.AdaptConfig(
-        batch_size=1, pairs_per_image=1, minutes=0.001), progress=False)
+        pairs_per_image=1, minutes=0.001, train=adapt.recipe(batch_size=1)), progress=False)
     assert timed.steps == 1
     # Two steps, then the same run continued to three, against three steps in one go.
     first = adapt.main(images, sfm, tmp_path / "a.pt", replace_steps(2), progress=False)
@@ -121,12 +122,25 @@ def replace_steps(steps):
 
 
 def test_recipe_ranges():
-    with pytest.raises(DgclocError, match="--outlier-rate"):
-        adapt.AdaptConfig(outlier_rate=(0.9, 0.5))
+    with pytest.raises(DgclocError, match="outlier_rate"):
+        adapt.recipe(outlier_rate=(0.9, 0.5))
+    with pytest.raises(DgclocError, match="sets max_steps itself"):
+        adapt.recipe(max_steps=3)
     with pytest.raises(DgclocError, match="--pairs-per-image"):
         adapt.AdaptConfig(pairs_per_image=11)
     with pytest.raises(DgclocError, match="--minutes"):
         adapt.AdaptConfig(minutes=0)
+
+
+def test_recipe_identity_is_what_it_was_before_the_recipe_moved_into_trainconfig():
+    """Adapted weights cached under the run's identity stay found: the default recipe's
+    identity is the one AdaptConfig's own fields gave, and a changed trainer field enters it."""
+    assert adapt.AdaptConfig().identity() == {
+        "lr": 3e-4, "batch_size": 8, "outlier_rate": (0.5, 1.0), "loss": "balanced",
+        "freeze": [], "pairs_per_image": 3, "seed": 0}
+    assert adapt.AdaptConfig(train=adapt.recipe(num_threads=1)).identity() == \
+        adapt.AdaptConfig().identity()
+    assert adapt.AdaptConfig(train=adapt.recipe(npts=(50, 512))).identity()["npts"] == (50, 512)
 
 
 def test_whole_run_adapts_before_matching(maupertuis, tmp_path):

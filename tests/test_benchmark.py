@@ -83,9 +83,9 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
                                  tmp_path / "scenes" / "et", 0, progress=False)  # cached
     reference = read_model(tmp_path / "scenes" / "et" / "reference" / "model")
     names = sorted(im.name for im in reference.images.values() if im.has_pose)
-    assert list(prepared.queries) == names[::benchmark.QUERY_EVERY]
-    db_model = read_model(prepared.db_model)
-    assert not set(prepared.queries) & {im.name for im in db_model.images.values()}
+    assert list(prepared.scene.queries) == names[::benchmark.QUERY_EVERY]
+    db_model = read_model(prepared.scene.sfm)
+    assert not set(prepared.scene.queries) & {im.name for im in db_model.images.values()}
     assert prepared.depth > 0
     # The fold map reuses the reference's features and db-db matches: the same model as
     # extracting and matching the db images alone, up to the random sampling of the two-view
@@ -94,7 +94,7 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
     db_images = list(db_model.images.values())
     cameras = {im.name: Camera.from_pycolmap(db_model.cameras[im.camera_id]) for im in db_images}
     poses = {im.name: Rigid3d.from_pycolmap(im.cam_from_world()) for im in db_images}
-    own = triangulate(prepared.images, cameras, poses, tmp_path / "own")
+    own = triangulate(prepared.scene.images, cameras, poses, tmp_path / "own")
     assert db_model.num_points3D() > 100
     assert abs(own.num_points3D() - db_model.num_points3D()) <= 0.02 * own.num_points3D()
     assert abs(own.compute_num_observations() - db_model.compute_num_observations()) \
@@ -105,7 +105,7 @@ def test_benchmark_end_to_end_on_real_photos(tmp_path):
     records = merge_folds(load_records(tmp_path / "records.json"))
     assert {r.matcher for r in records} == {"sift-nn", "lighterglue", "lighterglue+full"}
     for record in records:  # XFeat: its own features, re-triangulated map and retrieval
-        assert len(record.queries) == len(prepared.queries)  # a labelled variant runs once
+        assert len(record.queries) == len(prepared.scene.queries)  # a labelled variant runs once
         best = min(record.queries, key=lambda q: q.translation_rel)
         assert best.estimated and best.translation_rel < 0.05, record.matcher
         assert best.verification["num_inliers"] > 20

@@ -15,7 +15,6 @@ import dgcloc.datasets
 from dgcloc import features, pipeline
 from dgcloc.datasets import (
     DATASETS,
-    SceneInputs,
     check,
     prepare_scene,
     rgbd,
@@ -30,7 +29,8 @@ from dgcloc.io.features import features_provenance, read_features
 from dgcloc.io.text import read_pairs, read_poses, read_query_list
 from dgcloc.matchers.sift_nn import SiftNNConfig, match_descriptors
 from dgcloc.pnp import confs
-from dgcloc.scene_map import build_map
+from dgcloc.scene import Scene
+from dgcloc.scene_map import SceneMap, build_map
 from dgcloc.verification import VerifyConfig
 
 STAIRS = ("data", "real", "7scenes_stairs_kapture")
@@ -49,8 +49,7 @@ def stairs(tmp_path_factory):
     inputs = sevenscenes.prepare_depth(root.parent, root.name)
     feature_path = work / "features.h5"
     features.main(inputs.images, feature_path, inputs.image_names, progress=False)
-    inputs.build_map(feature_path)
-    return inputs, feature_path, work
+    return inputs, inputs.build_map(feature_path), feature_path, work
 
 
 def grid_model(frames, model_camera: Camera, step: int = 40) -> ModelArrays:
@@ -96,7 +95,7 @@ def stairs_frames(root, names):
 
 
 def test_depth_route_uses_splits_pose_txt_and_the_colour_camera(stairs):
-    inputs, _, _ = stairs
+    inputs, _, _, _ = stairs
     root = stairs_root()
     assert inputs.route == "depth" and inputs.sfm is None and inputs.pairs is None
     assert [n[:6] for n in inputs.db_names] == ["seq-02"] * 3 + ["seq-03"] * 3
@@ -115,8 +114,7 @@ def test_depth_route_uses_splits_pose_txt_and_the_colour_camera(stairs):
 
 
 def test_depth_points_sit_exactly_on_their_own_keypoints(stairs):
-    inputs, feature_path, _ = stairs
-    smap = inputs.scene_map
+    inputs, smap, feature_path, _ = stairs
     assert smap.num_images == 6 and smap.num_points > 1000
     np.testing.assert_array_equal(np.diff(smap.track_offsets), 1)  # one frame per point
     obs_image = np.repeat(np.arange(smap.num_images), np.diff(smap.obs_offsets))
@@ -137,8 +135,7 @@ def test_depth_points_sit_exactly_on_their_own_keypoints(stairs):
 
 
 def test_invalid_depth_is_filtered_on_real_frames(stairs):
-    inputs, feature_path, _ = stairs
-    smap = inputs.scene_map
+    inputs, smap, feature_path, _ = stairs
     saturated = 0
     for i, name in enumerate(smap.image_names):
         kp = read_features(feature_path, name, with_descriptors=False).keypoints
@@ -193,8 +190,7 @@ def test_depth_validity_rules_and_truncation():
 def test_points_agree_across_frames(stairs):
     """Cross-frame consistency: db points projected with the GT poses land on SIFT-matched
     keypoints of the next frame, and on the depth another sequence's frame measured."""
-    inputs, feature_path, _ = stairs
-    smap = inputs.scene_map
+    inputs, smap, feature_path, _ = stairs
     cam = CALIB.color_camera()
     a, b = "seq-02/frame-000000.color.jpg", "seq-02/frame-000001.color.jpg"
     kp_idx, pt_idx = smap.observations(smap.image_index(a))
@@ -219,12 +215,11 @@ def test_points_agree_across_frames(stairs):
 
 
 def test_depth_route_runs_through_the_generic_pipeline(stairs):
-    inputs, feature_path, work = stairs
+    inputs, smap, feature_path, work = stairs
     generic = write_generic_scene(inputs, work / "generic", feature_path)
     assert generic.pairs is None and "--pairs" not in generic.command
     assert (work / "generic" / "command.txt").read_text().startswith("dgcloc localize")
     rebuilt = build_map(read_model(generic.sfm), feature_path, progress=False)
-    smap = inputs.scene_map
     np.testing.assert_array_equal(rebuilt.obs_keypoint, smap.obs_keypoint)
     np.testing.assert_array_equal(rebuilt.point_ids, smap.point_ids)
     np.testing.assert_array_equal(rebuilt.xyz, smap.xyz)
@@ -267,7 +262,7 @@ def test_depth_route_on_xfeat_keypoints_with_lighterglue(tmp_path):
                                        progress=False, console=Console(quiet=True))
     feature_path = tmp_path / "features.h5"
     assert features.detector_of(features_provenance(feature_path).settings) == "xfeat"
-    smap = inputs.scene_map
+    smap = SceneMap.load(tmp_path / "map.h5")
     assert smap.num_points > 500 and smap.detector == "xfeat"
     for i, name in enumerate(smap.image_names):
         feats = read_features(feature_path, name, with_descriptors=False)
@@ -339,7 +334,7 @@ def sattler_root(tmp_path_factory):
 def test_sfm_route_reads_sattler_layout_and_drops_test_images(sattler_root, tmp_path):
     root, full, test, train = sattler_root
     inputs = prepare_scene("7scenes", "Stairs", root, tmp_path, route="sfm")
-    assert isinstance(inputs, SceneInputs) and inputs.map_builder is None
+    assert isinstance(inputs, Scene) and inputs.route == "sfm"
     assert inputs.images == root / "stairs" and inputs.protocol.pnp == "hloc"
     reference = ModelArrays.read(inputs.sfm)
     assert inputs.sfm == tmp_path / "reference_sfm"

@@ -68,7 +68,7 @@ def cambridge_root(tmp_path_factory):
 def test_cambridge_route_rescales_model_queries_and_observations(cambridge_root, tmp_path):
     root, full, train, test = cambridge_root
     inputs = prepare_scene("cambridge", "shop", root, tmp_path)
-    assert inputs.scene == "ShopFacade" and inputs.images == root / "ShopFacade"
+    assert inputs.name == "ShopFacade" and inputs.images == root / "ShopFacade"
     assert inputs.sfm == tmp_path / "model_train_fullres"
     model = ModelArrays.read(inputs.sfm)
     train_1024 = full.without_images(test)

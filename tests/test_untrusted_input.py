@@ -671,16 +671,15 @@ def test_dataset_protocol_keeps_the_given_pnp_options():
 @pytest.mark.slow
 def test_benchmark_notes_reach_the_report(run, tmp_path):
     """A dataset scene's protocol caveats are written into report.json and report.md."""
-    from dgcloc.datasets import BENCHMARK_PROTOCOLS, SceneInputs
-    from dgcloc.pipeline import RunConfig, run_scene, scene_from_dataset
+    from dgcloc.datasets import BENCHMARK_PROTOCOLS, benchmark_scene
+    from dgcloc.pipeline import RunConfig, run_scene
 
     cams, gt = holdout_queries(run.model, [QUERY])
     protocol = BENCHMARK_PROTOCOLS[("7scenes", "sfm")]
-    inputs = SceneInputs(
-        dataset="7scenes", scene="maupertuis", route="sfm", images=run.images, queries=cams,
-        gt=gt, db_names=["00.jpg", "02.jpg", "03.jpg"], pairs=None, protocol=protocol,
-        sfm=run.model, notes=["model triangulated by dgcloc, not comparable to hloc"])
-    run_scene(scene_from_dataset(inputs), tmp_path / "w", RunConfig(), progress=False)
+    scene = benchmark_scene(
+        "7scenes", "maupertuis", "sfm", run.images, cams, gt, ["00.jpg", "02.jpg", "03.jpg"],
+        None, sfm=run.model, notes=["model triangulated by dgcloc, not comparable to hloc"])
+    run_scene(scene, tmp_path / "w", RunConfig(), progress=False)
     report = json.loads((tmp_path / "w" / "report.json").read_text())
     assert "model triangulated by dgcloc, not comparable to hloc" in report["notes"]
     assert protocol.notes in report["notes"]

@@ -133,7 +133,7 @@ def localization(
 ):
     """Localize held-out photos of real captures against maps re-triangulated without them."""
     from .. import benchmark
-    from ..adapt import AdaptConfig
+    from ..adapt import AdaptConfig, recipe
 
     if adapt_lr is not None and not (adapt_minutes or adapt_steps):
         raise DgclocError("--adapt-lr is the adaptations' learning rate: give --adapt-minutes or "
@@ -142,7 +142,7 @@ def localization(
     md = benchmark.main(shared or layout.shared_folder(), output, scene or (), split,
                         matcher or ("sift-nn", "dgcgnn"), solver or ("opencv", "pycolmap"),
                         options, folds, console=console, adapt_minutes=adapt_minutes or (),
-                        adapt_recipe=AdaptConfig(weights=weights, **(
-                            {} if adapt_lr is None else {"lr": adapt_lr})),
+                        adapt_recipe=AdaptConfig(weights=weights, train=recipe(**(
+                            {} if adapt_lr is None else {"lr": adapt_lr}))),
                         adapt_steps=adapt_steps or ())
     console.print(f"benchmark: {md}")

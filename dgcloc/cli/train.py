@@ -73,10 +73,14 @@ def train(
 
 
 def _recipe_default(name: str) -> str:
-    """The recipe's default for an option's help (dgcloc.adapt.AdaptConfig is its one home)."""
-    from ..adapt import AdaptConfig
+    """The recipe's default for an option's help (dgcloc.adapt is its one home), read without
+    building a config (that would import torch for --help)."""
+    from dataclasses import fields
 
-    value = getattr(AdaptConfig(), name)
+    from .. import adapt
+
+    defaults = {f.name: f.default for f in fields(adapt.AdaptConfig)}
+    value = adapt.RECIPE[name] if name in adapt.RECIPE else defaults[name]
     if name == "outlier_rate":
         return "natural" if value is None else f"{value[0]:g},{value[1]:g}"
     if name == "freeze":
@@ -134,20 +138,37 @@ def adapt(
 
     if minutes is not None and steps is not None:
         raise DgclocError("give --minutes or --steps, not both")
-    given = {k: v for k, v in {
-        "weights": weights, "minutes": minutes, "steps": steps, "lr": lr,
-        "batch_size": batch_size, "loss": loss, "pairs_per_image": pairs_per_image, "seed": seed,
-        "threads": threads, "freeze": None if freeze is None else tuple(freeze)}.items()
-        if v is not None}  # options not given keep the recipe's defaults
+    # options not given keep the recipe's defaults
+    train = {k: v for k, v in {"lr": lr, "batch_size": batch_size, "loss": loss, "seed": seed,
+                               "num_threads": threads, "freeze": freeze}.items() if v is not None}
+    if outlier_rate is not None:
+        train["outlier_rate"] = _outlier_rate(outlier_rate)
+    given = {k: v for k, v in {"weights": weights, "minutes": minutes, "steps": steps,
+                               "pairs_per_image": pairs_per_image}.items() if v is not None}
     if steps is not None:
         given["minutes"] = None  # the budget is in steps
-    if outlier_rate is not None:
-        given["outlier_rate"] = _outlier_rate(outlier_rate)
-    conf = AdaptConfig(**given)
+    conf = AdaptConfig(**given, train=_recipe(train))
     record = adapt_main(images, sfm, output, conf, holdout or (), workdir, console=console)
     console.print(f"adapted weights: {record.output} ({record.steps} steps, "
                   f"{record.train_minutes:.2f} min, {record.samples} samples from "
                   f"{record.images} db images); use them with --weights")
+
+
+def _recipe(changes: dict):
+    """The adaptation's TrainConfig with the options given; TrainConfig names its fields in
+    its errors, the message names the options instead."""
+    from ..adapt import recipe
+    from ..errors import DgclocError
+
+    try:
+        return recipe(**changes)
+    except DgclocError as err:
+        field_name = str(err).split(" ", 1)[0]
+        if field_name not in changes:
+            raise
+        option = "--threads" if field_name == "num_threads" else \
+            f"--{field_name.replace('_', '-')}"
+        raise DgclocError(str(err).replace(field_name, option, 1)) from None
 
 
 def _outlier_rate(text: str) -> tuple[float, float] | None:

@@ -26,7 +26,8 @@ import numpy as np
 from ..errors import DgclocError
 from ..geometry import Camera, Rigid3d
 from ..io.text import pair_file, read_pairs
-from .base import BENCHMARK_PROTOCOLS, SceneInputs
+from ..scene import Scene
+from .base import benchmark_scene
 from .model_arrays import ModelArrays, image_size, scale_camera
 from .nvm import nvm_to_model, read_nvm
 
@@ -126,7 +127,7 @@ def prepare_sfm(
     gt: Literal["sattler", "posenet"] = "sattler",
     reference: Literal["sattler", "nvm"] = "sattler",
     size: tuple[int, int] | None = None,
-) -> SceneInputs:
+) -> Scene:
     """hloc's Cambridge route. The rescaled db model goes to ``<workdir>/model_train_fullres``.
 
     ``gt="posenet"`` takes the ground truth from ``dataset_test.txt`` instead (GoMatch's
@@ -184,9 +185,6 @@ def prepare_sfm(
         pairs = {q: raw[q] for q in query_names}
     else:
         notes.append(f"no {PAIRS_NAME}: pairs=None (the pipeline retrieves with VLAD)")
-    return SceneInputs(
-        dataset="cambridge", scene=scene, route="sfm", images=scene_dir, queries=queries,
-        gt=gt_poses, db_names=list(model.image_names), pairs=pairs,
-        protocol=BENCHMARK_PROTOCOLS[("cambridge", "sfm")], sfm=sfm, name_style=NAME_STYLE,
-        notes=notes,
-    )
+    return benchmark_scene("cambridge", scene, "sfm", scene_dir, queries, gt_poses,
+                           list(model.image_names), pairs, sfm=sfm, name_style=NAME_STYLE,
+                           notes=notes)

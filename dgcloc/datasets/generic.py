@@ -1,7 +1,8 @@
-"""A benchmark scene written as the generic inputs of ``dgcloc localize``.
+"""A dataset scene written as the generic inputs of ``dgcloc localize``.
 
-:func:`write_generic_scene` turns a :class:`SceneInputs` into the hloc text files the command
-line reads, so every route of every adapter can also be run as a generic scene.
+:func:`write_generic_scene` turns a dataset's :class:`~dgcloc.scene.Scene` into the hloc text
+files the command line reads, so every route of every adapter can also be run as a generic
+scene.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from pathlib import Path
 from ..errors import DgclocError
 from ..io.atomic import write_text_atomic
 from ..io.text import write_pairs, write_poses, write_query_list
-from .base import SceneInputs
+from ..layout import TOPK
+from ..scene import Scene
 from .rgbd import scene_map_to_model
 
 
@@ -29,7 +31,7 @@ class GenericScene:
 
 
 def write_generic_scene(
-    inputs: SceneInputs, outdir: Path, feature_path: Path | None = None
+    scene: Scene, outdir: Path, feature_path: Path | None = None
 ) -> GenericScene:
     """Write ``queries.txt``, ``gt_poses.txt``, ``pairs.txt`` (hloc formats) and, for the
     depth route, ``model/`` (the depth points as a COLMAP model, which needs the
@@ -38,26 +40,26 @@ def write_generic_scene(
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     queries, gt = outdir / "queries.txt", outdir / "gt_poses.txt"
-    write_query_list(queries, inputs.queries)
-    write_poses(gt, inputs.gt)
+    write_query_list(queries, scene.queries)
+    write_poses(gt, scene.gt)
     pairs = None
-    if inputs.pairs is not None:
+    if scene.pairs is not None:
         pairs = outdir / "pairs.txt"
-        write_pairs(pairs, inputs.pairs)
-    if inputs.sfm is not None:
-        sfm = inputs.sfm
+        write_pairs(pairs, scene.pairs)
+    if scene.sfm is not None:
+        sfm = scene.sfm
     else:
         if feature_path is None:
             raise DgclocError("the depth route's model needs feature_path (the features.h5 "
                               "of the db frames)")
         # Rebuilt on exactly these keypoints, so the model and the file agree.
-        smap = inputs.build_map(feature_path)
+        smap = scene.build_map(feature_path)
         sfm = scene_map_to_model(smap, Path(feature_path)).write(outdir / "model")
     command = " ".join([
-        "dgcloc localize", f"--images {inputs.images}", f"--sfm {sfm}",
+        "dgcloc localize", f"--images {scene.images}", f"--sfm {sfm}",
         f"--queries {queries}", *([f"--pairs {pairs}"] if pairs else []), f"--gt {gt}",
-        f"--topk {inputs.protocol.topk}", f"--units {inputs.units}",
+        f"--topk {scene.protocol.topk if scene.protocol else TOPK}", f"--units {scene.units}",
         f"--workdir {outdir / 'run'}",
     ])
     write_text_atomic(outdir / "command.txt", command + "\n")
-    return GenericScene(Path(inputs.images), Path(sfm), queries, gt, pairs, command)
+    return GenericScene(Path(scene.images), Path(sfm), queries, gt, pairs, command)

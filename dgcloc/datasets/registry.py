@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import DgclocError
+from ..scene import Route, Scene
 from . import cambridge, sevenscenes
-from .base import Route, SceneInputs
 
 
 @dataclass(frozen=True)
@@ -46,12 +46,11 @@ def prepare_scene(
     root: Path,
     workdir: Path,
     route: Route = "sfm",
-    feature_path: Path | None = None,
     **options,
-) -> SceneInputs:
-    """The :class:`SceneInputs` of one scene; ``options`` go to the adapter (paths of the
-    model, pairs and lists; ``calibration`` for the depth route; ``gt``, ``reference`` and
-    ``size`` for Cambridge). With ``feature_path`` the map is built on it as well."""
+) -> Scene:
+    """The :class:`~dgcloc.scene.Scene` of one dataset scene under its route's protocol;
+    ``options`` go to the adapter (paths of the model, pairs and lists; ``calibration`` for
+    the depth route; ``gt``, ``reference`` and ``size`` for Cambridge)."""
     if dataset not in DATASETS:
         raise DgclocError(f"unknown dataset {dataset!r}; datasets: {', '.join(DATASETS)}")
     info = DATASETS[dataset]
@@ -59,11 +58,7 @@ def prepare_scene(
         raise DgclocError(f"{dataset} has no {route!r} route; routes: {', '.join(info.routes)}")
     scene = info.scene(scene)
     if dataset == "7scenes" and route == "depth":
-        return sevenscenes.prepare_depth(root, scene, feature_path=feature_path, **options)
+        return sevenscenes.prepare_depth(root, scene, **options)
     if dataset == "7scenes":
-        inputs = sevenscenes.prepare_sfm(root, scene, workdir, **options)
-    else:
-        inputs = cambridge.prepare_sfm(root, scene, workdir, **options)
-    if feature_path is not None:
-        inputs.build_map(feature_path)
-    return inputs
+        return sevenscenes.prepare_sfm(root, scene, workdir, **options)
+    return cambridge.prepare_sfm(root, scene, workdir, **options)

@@ -34,7 +34,8 @@ from ..errors import DgclocError
 from ..geometry import Camera
 from ..io.atomic import write_text_atomic
 from ..io.text import pair_file, read_pairs
-from .base import BENCHMARK_PROTOCOLS, SceneInputs
+from ..scene import Scene
+from .base import benchmark_scene
 from .model_arrays import ModelArrays
 from .rgbd import (
     CENTRED_7SCENES,
@@ -175,14 +176,13 @@ def _pair_file(root: Path, scene: str, pairs_path: Path | None | Default) -> Pat
 def prepare_depth(
     root: Path,
     scene: str,
-    feature_path: Path | None = None,
     pairs_path: Path | None | Default = "default",
     calibration: RGBDCalibration = GOMATCH_7SCENES,
     progress: bool = False,
-) -> SceneInputs:
+) -> Scene:
     """GoMatch's depth route. With a pair file its queries and db frames are used (as
     ``process_scenes_retrieval`` does); otherwise the test and train splits, and
-    ``pairs=None`` (the pipeline retrieves). With ``feature_path`` the map is built now."""
+    ``pairs=None`` (the pipeline retrieves)."""
     scene_dir = Path(root) / scene
     if not scene_dir.is_dir():
         raise DgclocError(f"7Scenes scene folder {scene!r} not found", root)
@@ -221,16 +221,10 @@ def prepare_depth(
     if pairs is not None:
         pairs = {q: [d for d in dbs if d not in skipped] for q, dbs in pairs.items() if q in gt}
     camera = calibration.color_camera()
-    inputs = SceneInputs(
-        dataset="7scenes", scene=scene, route="depth", images=scene_dir,
-        queries={name: camera for name in gt}, gt=gt, db_names=[f.name for f in frames],
-        pairs=pairs, protocol=BENCHMARK_PROTOCOLS[("7scenes", "depth")],
-        map_builder=partial(_build, frames=frames, progress=progress),
-        name_style=NAME_STYLE, notes=notes,
-    )
-    if feature_path is not None:
-        inputs.build_map(feature_path)
-    return inputs
+    return benchmark_scene("7scenes", scene, "depth", scene_dir, {name: camera for name in gt},
+                           gt, [f.name for f in frames], pairs,
+                           map_builder=partial(_build, frames=frames, progress=progress),
+                           name_style=NAME_STYLE, notes=notes)
 
 
 TRIANGULATED_NOTE = "TRIANGULATED_BY_DGCLOC.txt"
@@ -298,7 +292,7 @@ def prepare_sfm(
     sfm_dir: Path | None = None,
     test_list: Path | None = None,
     pairs_path: Path | None | Default = "default",
-) -> SceneInputs:
+) -> Scene:
     """hloc's 7Scenes route: the reference model (SIFT model minus the test images) is
     written to ``<workdir>/reference_sfm``."""
     scene_dir = Path(root) / scene
@@ -339,9 +333,6 @@ def prepare_sfm(
     else:
         notes.append("no DenseVLAD pair file: pairs=None (not hloc's protocol; the pipeline "
                      "retrieves with VLAD)")
-    return SceneInputs(
-        dataset="7scenes", scene=scene, route="sfm", images=scene_dir, queries=queries,
-        gt={n: poses[n] for n in test}, db_names=list(reference.image_names), pairs=pairs,
-        protocol=BENCHMARK_PROTOCOLS[("7scenes", "sfm")], sfm=sfm, name_style=NAME_STYLE,
-        notes=notes,
-    )
+    return benchmark_scene("7scenes", scene, "sfm", scene_dir, queries,
+                           {n: poses[n] for n in test}, list(reference.image_names), pairs,
+                           sfm=sfm, name_style=NAME_STYLE, notes=notes)

@@ -47,7 +47,7 @@ def relocalize(source: Path, matcher: str, conf: GuidedConfig,
         matches_path = fold_dir / f"matches-{matcher}.h5"
         recorded = original.get((scene.name, "opencv"), {})
         if prepared is None or not matches_path.exists() \
-                or not set(prepared.queries) <= set(recorded):
+                or not set(prepared.scene.queries) <= set(recorded):
             continue  # a fold the source run has not finished
         _, smap = load_inputs(fold_dir / "features.h5", fold_dir / "map.h5")
         matches = read_all_matches(matches_path)
@@ -55,13 +55,13 @@ def relocalize(source: Path, matcher: str, conf: GuidedConfig,
             pnp = replace(confs["default"], solver=solver)
             run = RunRecord(scene.name, scene.split, f"{matcher}+guided", solver,
                                       prepared.depth)
-            for name, camera in prepared.queries.items():
+            for name, camera in prepared.scene.queries.items():
                 features = read_features(fold_dir / "features.h5", name,
                                          with_descriptors=False)
                 r = localize_query(name, matches[name], features, camera, smap, pnp,
                                    VerifyConfig(enabled=False), guided=conf)
                 before = original[(scene.name, solver)][name]
-                err = pose_error(name, r.estimate, prepared.gt[name])
+                err = pose_error(name, r.estimate, prepared.scene.gt[name])
                 run.queries.append(QueryRecord(
                     name, r.estimate is not None, err.center_error / prepared.depth,
                     err.rotation_deg, None if r.verification is None else r.verification.to_dict(),

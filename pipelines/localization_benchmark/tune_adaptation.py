@@ -25,15 +25,15 @@ from pathlib import Path
 import numpy as np
 
 from dgcloc import benchmark, layout
-from dgcloc.adapt import AdaptConfig
+from dgcloc.adapt import AdaptConfig, recipe
 from dgcloc.benchmark_records import load_records, merge_folds
 from dgcloc.benchmark_report import pooled
 from dgcloc.verification import VerifyConfig
 
 LATER_LAYERS = ("transport_cost", "pos_encoder", "color_encoder", "global_graph", "init_layers")
-# The first try, written out (AdaptConfig's defaults are the recipe this tuning chose).
+# The first try, written out (dgcloc.adapt.RECIPE is the recipe this tuning chose).
 BASE = {"loss": "balanced", "lr": 1e-4, "batch_size": 8, "outlier_rate": (0.5, 1.0),
-        "freeze": (), "pairs_per_image": 3}
+        "freeze": [], "pairs_per_image": 3}
 RECIPES: dict[str, dict] = {name: {**BASE, **change} for name, change in {
     "base": {},
     "reference-loss": {"loss": "reference"},
@@ -48,10 +48,12 @@ RECIPES: dict[str, dict] = {name: {**BASE, **change} for name, change in {
 def run(output: Path, recipes: list[str], steps: int, folds: int, threads: int | None,
         shared: Path | None) -> None:
     for name in recipes:
-        recipe = AdaptConfig(threads=threads, **RECIPES[name])
-        print(f"recipe {name}: {recipe}")
+        train = dict(RECIPES[name])
+        pairs = train.pop("pairs_per_image")
+        conf = AdaptConfig(pairs_per_image=pairs, train=recipe(num_threads=threads, **train))
+        print(f"recipe {name}: {conf}")
         benchmark.main(shared or layout.shared_folder(), output / name, split="validation",
-                       matcher_names=("dgcgnn",), folds=folds, adapt_recipe=recipe,
+                       matcher_names=("dgcgnn",), folds=folds, adapt_recipe=conf,
                        adapt_steps=[steps], scene_cache=output / "scenes")
 
 

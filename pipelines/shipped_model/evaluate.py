@@ -27,7 +27,7 @@ from rich.console import Console
 from dgcloc import demo, evaluate_matching
 from dgcloc.datasets import prepare_scene
 from dgcloc.model import DGCGNN, load_matcher, save_matcher
-from dgcloc.pipeline import RunConfig, run_scene, scene_from_dataset
+from dgcloc.pipeline import RunConfig, run_scene
 from dgcloc.pnp import confs
 from dgcloc.training.cache import main as build_cache
 from dgcloc.training.cache_format import read_samples
@@ -76,7 +76,7 @@ def main(weights: Path, out: Path, data: Path) -> dict:
         conf = RunConfig(matcher="sift-nn" if w is None else "dgcgnn",
                          matcher_options={} if w is None else {"weights": w},
                          pnp=confs[inputs.protocol.pnp], units="m")
-        res = run_scene(scene_from_dataset(inputs), out / f"stairs_{label}", conf,
+        res = run_scene(inputs, out / f"stairs_{label}", conf,
                         progress=False, console=console)
         rec = json.loads(res.report.read_text())
         results["localization"][f"7scenes stairs, {label}"] = _summary(rec)
