@@ -22,23 +22,22 @@ import numpy as np
 from rich.console import Console
 from rich.progress import track
 
-from . import layout, matchers
+from . import benchmark, layout, matchers
 from . import match as match_stage
 from .benchmark_records import THRESHOLDS as BENCHMARK_THRESHOLDS
 from .benchmark_records import summarize
 from .benchmark_scenes import SCENES, select_scenes
 from .evaluation import RecallThreshold, evaluate_poses
-from .geometry import Rigid3d
-from .io.atomic import atomic_path, write_text_atomic
+from .geometry import Camera, Rigid3d
+from .io.atomic import write_text_atomic
 from .io.colmap import holdout_queries, read_model
 from .io.features import read_features_many
-from .io.h5 import open_h5
-from .io.matches import write_query_matches
 from .localize import localize_query, write_pose_outputs
-from .pipeline import RunConfig, prepare_stages, run_facts, scene_of_model
-from .pnp import PnPConfig
-from .provenance import Provenance, write_h5
+from .pipeline import RunConfig, StageFiles, prepare_stages, run_facts
+from .pnp import PnPConfig, PoseResult
+from .provenance import Provenance
 from .report import comparison_table, print_report, write_report
+from .scene import scene_of_model
 from .sfm import reconstruct
 from .verification import default_for
 
@@ -122,55 +121,25 @@ def sacre_coeur(
     stage = prepare_stages(scene_of_model(DEMO_IMAGES, model_dir, cameras, gt, (), model,
                                           progress=False),
                            workdir, topk=topk, progress=progress, timings=timings)
-    feature_path, full_map, retrieval = stage.features, stage.smap, stage.retrieval
-    features_prov, names = stage.features_prov, full_map.image_names
-
-    from .benchmark import scene_depth
-
-    feats = read_features_many(feature_path, names)
-    depth = scene_depth(model_dir)
-    pnp = PnPConfig()
+    depth = benchmark.scene_depth(model_dir)
     outputs: dict[str, Path] = {}
-    evaluations = {}
-    refused: dict[str, int] = {}
+    evaluations, refused = {}, {}
     for rank, matcher_name in enumerate(matchers_to_run):
         matcher = matchers.create(matcher_name, **(matcher_options or {}).get(matcher_name, {}))
         # The first matcher's files go to the work directory itself (poses.txt, report.json),
         # the others' to a folder each.
         sub = workdir if rank == 0 else workdir / matcher_name
         sub.mkdir(parents=True, exist_ok=True)
-        t_match = t_loc = 0.0
-        results = []
-        matches_path = sub / layout.matches(matcher_name)
-        verify = default_for(matcher_name)
-        lists = match_stage.topk_lists(retrieval, names, full_map, topk)
-        # Each query is matched against the map without it (leave-one-out).
-        base = match_stage.provenance(features_prov, full_map, lists, matcher, topk, cameras)
-        prov = Provenance.create("match", {**base.settings, "leave_one_out": True}, base.inputs)
-        with atomic_path(matches_path) as tmp, open_h5(tmp, "w") as fd:
-            write_h5(fd, prov)
-            for name in track(names, description=f"5/5 {matcher_name}", disable=not progress):
-                t = time.perf_counter()
-                loo_map = full_map.without_images([name])
-                m = match_stage.match_query(matcher, name, feats[name], cameras[name], loo_map,
-                                            lists[name], feats)
-                write_query_matches(fd, name, m)
-                t_match += time.perf_counter() - t
-                t = time.perf_counter()
-                results.append(localize_query(name, m, feats[name], cameras[name], loo_map, pnp,
-                                              verify))
-                t_loc += time.perf_counter() - t
-        poses_path, _ = write_pose_outputs(
-            sub / layout.POSES, results, pnp, cameras,
-            {"features": features_prov.fingerprint, "map": full_map.provenance.fingerprint,
-             "matches": prov.fingerprint}, verify)
-        stage_times = {**timings, "match": t_match, "localize": t_loc}
+        results, poses_path, stage_times = leave_one_out(stage, matcher, cameras, topk, sub,
+                                                         progress)
+        stage_times = {**timings, **stage_times}
+        names = stage.smap.image_names
         evaluation = evaluate_poses(
             in_percent_of_depth({r.name: r.cam_from_world for r in results}, depth),
             in_percent_of_depth(gt, depth), names, THRESHOLDS)
         evaluations[matcher_name] = evaluation
         refused[matcher_name] = sum(r.rejected_pose is not None for r in results)
-        extra = run_facts(full_map, workdir / layout.MAP, results,
+        extra = run_facts(stage.smap, workdir / layout.MAP, results,
                           RunConfig(matcher_name, topk=topk))
         extra["protocol"] = "leave-one-out on the bundled Sacré-Cœur photos"
         extra["scene_depth"] = depth
@@ -184,30 +153,71 @@ def sacre_coeur(
         outputs.update({f"{matcher_name}:{k}": v for k, v in paths.items()})
         outputs[f"{matcher_name}:poses"] = poses_path
     if len(evaluations) > 1:
-        table = comparison_table(evaluations, UNITS)
-        write_text_atomic(workdir / "comparison.md", f"# Sacré-Cœur leave-one-out\n\n{table}")
-        console.print("\n[bold]side by side[/] (hloc protocol: the camera-centre error; a "
-                      "query that is not localized counts as failed)")
-        for name, ev in evaluations.items():
-            median = ("failed" if not np.isfinite(ev.hloc.median_translation) else
-                      f"{ev.hloc.median_translation:.2g} {UNITS} / "
-                      f"{ev.hloc.median_rotation_deg:.2g}°")
-            console.print(
-                f"  {name:10s} localized {ev.hloc.n_localized}/{ev.hloc.n_queries} "
-                f"({refused[name]} weak poses refused by verification), median {median}, "
-                f"within {ev.thresholds[0].label(UNITS)}: "
-                f"{100 * ev.hloc.recall[ev.thresholds[0]]:.0f} %")
-        console.print(
-            "  These ten tourist photos are the hard, wide-baseline case: the shipped DGC-GNN "
-            "does not localize them, and verification refuses its wrong poses instead of "
-            "reporting them. Case 2 shows a capture where it does.")
-        outputs["comparison"] = workdir / "comparison.md"
+        outputs["comparison"] = side_by_side(evaluations, refused, workdir, console)
     summary = {k: {"n_localized": e.hloc.n_localized, "n_queries": e.hloc.n_queries,
                    "n_refused": refused[k],
                    "median_center_error_pct_of_depth": e.hloc.median_translation,
                    "median_rotation_deg": e.hloc.median_rotation_deg}
                for k, e in evaluations.items()}
     return outputs, summary
+
+
+def leave_one_out(stage: StageFiles, matcher, cameras: Mapping[str, Camera], topk: int,
+                  out: Path, progress: bool) -> tuple[list[PoseResult], Path, dict[str, float]]:
+    """Each photo of the map matched and localized against the map without it: its matches
+    file (recording the leave-one-out), poses and log in ``out``, and the stages' seconds."""
+    full_map, names = stage.smap, stage.smap.image_names
+    feats = read_features_many(stage.features, names)
+    pnp, verify = PnPConfig(), default_for(matcher.name)
+    lists = match_stage.topk_lists(stage.retrieval, names, full_map, topk)
+    base = match_stage.provenance(stage.features_prov, full_map, lists, matcher, topk, cameras)
+    prov = Provenance.create("match", {**base.settings, "leave_one_out": True}, base.inputs)
+    times = {"match": 0.0, "localize": 0.0}
+    results: list[PoseResult] = []
+
+    def matched():
+        for name in track(names, description=f"5/5 {matcher.name}", disable=not progress):
+            t = time.perf_counter()
+            loo_map = full_map.without_images([name])
+            m = match_stage.match_query(matcher, name, feats[name], cameras[name], loo_map,
+                                        lists[name], feats)
+            times["match"] += time.perf_counter() - t
+            t = time.perf_counter()
+            results.append(localize_query(name, m, feats[name], cameras[name], loo_map, pnp,
+                                          verify))
+            times["localize"] += time.perf_counter() - t
+            yield name, m
+
+    match_stage.write_matches(out / layout.matches(matcher.name), prov, matched())
+    poses_path, _ = write_pose_outputs(
+        out / layout.POSES, results, pnp, cameras,
+        {"features": stage.features_prov.fingerprint, "map": full_map.provenance.fingerprint,
+         "matches": prov.fingerprint}, verify)
+    return results, poses_path, times
+
+
+def side_by_side(evaluations: Mapping, refused: Mapping[str, int], workdir: Path,
+                 console: Console) -> Path:
+    """The matchers of case 1 compared: ``comparison.md`` and the console lines."""
+    table = comparison_table(evaluations, UNITS)
+    path = workdir / "comparison.md"
+    write_text_atomic(path, f"# Sacré-Cœur leave-one-out\n\n{table}")
+    console.print("\n[bold]side by side[/] (hloc protocol: the camera-centre error; a "
+                  "query that is not localized counts as failed)")
+    for name, ev in evaluations.items():
+        median = ("failed" if not np.isfinite(ev.hloc.median_translation) else
+                  f"{ev.hloc.median_translation:.2g} {UNITS} / "
+                  f"{ev.hloc.median_rotation_deg:.2g}°")
+        console.print(
+            f"  {name:10s} localized {ev.hloc.n_localized}/{ev.hloc.n_queries} "
+            f"({refused[name]} weak poses refused by verification), median {median}, "
+            f"within {ev.thresholds[0].label(UNITS)}: "
+            f"{100 * ev.hloc.recall[ev.thresholds[0]]:.0f} %")
+    console.print(
+        "  These ten tourist photos are the hard, wide-baseline case: the shipped DGC-GNN "
+        "does not localize them, and verification refuses its wrong poses instead of "
+        "reporting them. Case 2 shows a capture where it does.")
+    return path
 
 
 def capture_case(
@@ -221,8 +231,6 @@ def capture_case(
     """Case 2: fold 0 of the benchmark's :data:`CAPTURE_SCENE`, run and scored as the
     benchmark does (OpenCV solver, each matcher's default verification); None, with a note,
     when the shared data folder is not there."""
-    from . import benchmark
-
     scene = select_scenes([CAPTURE_SCENE])[0]
     if shared is None or not scene.images(shared).is_dir():
         where = "no shared data folder given" if shared is None else f"{shared} has no {scene.path}"
@@ -232,9 +240,9 @@ def capture_case(
     console.print(f"  {scene.kind} ({scene.licence}); every 5th photo is a query against a map "
                   "re-triangulated without it. This is a [bold]validation[/] scene of the "
                   "benchmark: the verification rule was tuned on it.")
-    prepared = benchmark.prepare(scene, shared, workdir / "scene", CAPTURE_FOLD, progress)
-    runs = benchmark.run_scene(prepared, workdir / "run", matchers_to_run, ["opencv"],
-                               dict(matcher_options or {}), progress)
+    fold = benchmark.prepare(scene, shared, workdir / "scene", CAPTURE_FOLD, progress)
+    runs = benchmark.run_fold(fold, workdir / "run", matchers_to_run, ["opencv"],
+                              dict(matcher_options or {}), progress)
     summary = {}
     for run in runs:
         s = summarize(run, default_for(run.matcher))
@@ -245,7 +253,7 @@ def capture_case(
             f"{100 * s['recall@0.01,2']:.0f} %, within (5 %, 10°): "
             f"{100 * s['recall@0.05,10']:.0f} %; median camera-centre error "
             + (f"{100 * s['median_translation_rel']:.2f} % of the scene depth "
-               f"({prepared.depth:.3g} units)" if np.isfinite(s["median_translation_rel"])
+               f"({fold.depth:.3g} units)" if np.isfinite(s["median_translation_rel"])
                else "∞ (half the queries or more not localized)"))
     console.print(f"  The whole benchmark ({len(SCENES)} scenes, both solvers): "
                   "docs/localization_benchmark.md")

@@ -137,32 +137,57 @@ def localize_all(
     same query cameras: anything else would give confident poses from mismatched data.
     """
     features_prov, smap = load_inputs(feature_path, map_path)
-    matches_prov = read_h5_file(matches_path, "match")
+    matches_prov, all_matches = read_matches_of(matches_path, feature_path, features_prov,
+                                                map_path, smap)
     verify = verify or recorded_rule(matches_prov, features_prov)
-    require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
-    where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
-    require_input(matches_prov, matches_path, "map", smap.provenance, where)
     matched_cameras = matches_prov.settings.get("queries", {})
-    all_matches = read_all_matches(matches_path)
     results = []
     for name in track(list(queries), description="localize", disable=not progress):
-        if name not in all_matches:
-            raise DgclocError(f"query {name!r} is not in the matches file", matches_path)
-        if matched_cameras.get(name) != queries[name].to_tokens():
-            raise DgclocError(
-                f"query {name!r} was matched with another camera ({matched_cameras.get(name)}) "
-                "than the query list gives: use the query list of the match step",
-                matches_path)
-        m = all_matches[name]
-        features = read_features(feature_path, name, with_descriptors=False)
-        check_image_size(name, queries[name], features, feature_path)
-        if len(m) and int(m.keypoint_index.max()) >= len(features):
-            raise DgclocError(f"query {name!r}: matches refer to keypoints the features file "
-                              "does not have", matches_path)
+        m, features = query_inputs(name, queries[name], all_matches, matched_cameras,
+                                   feature_path, matches_path)
         results.append(localize_query(name, m, features, queries[name], smap, conf, verify))
     inputs = {"features": features_prov.fingerprint, "map": smap.provenance.fingerprint,
               "matches": matches_prov.fingerprint}
     return results, inputs
+
+
+def read_matches_of(matches_path: Path, feature_path: Path, features_prov: Provenance,
+                    map_path: Path | SceneMap, smap: SceneMap,
+                    ) -> tuple[Provenance, dict[str, QueryMatches]]:
+    """A matches file's provenance and matches, refused unless it was made from these
+    features and this map."""
+    matches_prov = read_h5_file(matches_path, "match")
+    require_input(matches_prov, matches_path, "features", features_prov, Path(feature_path))
+    where = map_path if not isinstance(map_path, SceneMap) else Path(MAP)
+    require_input(matches_prov, matches_path, "map", smap.provenance, where)
+    return matches_prov, read_all_matches(matches_path)
+
+
+def query_inputs(
+    name: str,
+    camera: Camera,
+    all_matches: Mapping[str, QueryMatches],
+    matched_cameras: Mapping[str, list[str]] | None,
+    feature_path: Path,
+    matches_path: Path | None,
+) -> tuple[QueryMatches, Features]:
+    """A query's matches and features (without descriptors), refused unless the matches were
+    made with this camera (``matched_cameras``, as the matches file records them; None: not
+    recorded) and refer to keypoints the features file has."""
+    if name not in all_matches:
+        raise DgclocError(f"query {name!r} is not in the matches file", matches_path)
+    if matched_cameras is not None and matched_cameras.get(name) != camera.to_tokens():
+        raise DgclocError(
+            f"query {name!r} was matched with another camera ({matched_cameras.get(name)}) "
+            "than the query list gives: use the query list of the match step",
+            matches_path)
+    m = all_matches[name]
+    features = read_features(feature_path, name, with_descriptors=False)
+    check_image_size(name, camera, features, feature_path)
+    if len(m) and int(m.keypoint_index.max()) >= len(features):
+        raise DgclocError(f"query {name!r}: matches refer to keypoints the features file "
+                          "does not have", matches_path)
+    return m, features
 
 
 def write_pose_outputs(poses_path: Path, results: Sequence[PoseResult], conf: PnPConfig,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -190,20 +190,50 @@ def main(
     features_prov, scene_map = load_inputs(feature_path, map_path)
     check_detector(matcher, features_prov.settings, feature_path)
     lists = topk_lists(retrieval, queries, scene_map, topk, pairs_source)
-    db_needed = sorted({d for dbs in lists.values() for d in dbs})
-    db_features = (
-        read_features_many(feature_path, db_needed) if matcher.needs_descriptors else None
-    )
-    with atomic_path(matches_path) as tmp, open_h5(tmp, "w") as fd:
-        write_h5(fd, provenance(features_prov, scene_map, lists, matcher, topk, queries))
+    db_features = database_features(feature_path, lists, matcher)
+
+    def matched() -> Iterator[tuple[str, QueryMatches]]:
+        """Each query matched as the file is written: never all of them held in memory."""
         for name in track(list(queries), description=f"match ({matcher.name})",
                           disable=not progress):
-            features = read_features(feature_path, name)
-            check_image_size(name, queries[name], features, feature_path)
-            if matcher.needs_descriptors and features.descriptors is None:
-                raise DgclocError(f"query {name!r} has no descriptors", feature_path)
-            write_query_matches(fd, name, match_query(matcher, name, features, queries[name],
-                                                      scene_map, lists[name], db_features))
+            features = query_features(feature_path, name, queries[name], matcher)
+            yield name, match_query(matcher, name, features, queries[name], scene_map,
+                                    lists[name], db_features)
+
+    prov = provenance(features_prov, scene_map, lists, matcher, topk, queries)
+    return write_matches(matches_path, prov, matched())
+
+
+def database_features(feature_path: Path, lists: Mapping[str, Sequence[str]],
+                      matcher: Matcher) -> dict[str, Features] | None:
+    """The features of every db image in ``lists``, for a matcher that needs their
+    descriptors; None for the others (they see the map's points only)."""
+    if not matcher.needs_descriptors:
+        return None
+    return read_features_many(feature_path, sorted({d for dbs in lists.values() for d in dbs}))
+
+
+def query_features(feature_path: Path, name: str, camera: Camera, matcher: Matcher,
+                   with_descriptors: bool = True) -> Features:
+    """A query's features, refused unless extracted at its camera's size and, for a matcher
+    that needs them, with descriptors."""
+    features = read_features(feature_path, name, with_descriptors)
+    check_image_size(name, camera, features, feature_path)
+    if matcher.needs_descriptors and features.descriptors is None:
+        raise DgclocError(f"query {name!r} has no descriptors", feature_path)
+    return features
+
+
+def write_matches(matches_path: Path, prov: Provenance,
+                  matches: Mapping[str, QueryMatches] | Iterable[tuple[str, QueryMatches]]
+                  ) -> Path:
+    """The matches file: ``prov``, then each query's matches in the order given. The stage and
+    a distributed run (:mod:`dgcloc.distributed`) both write it here, so in the same order
+    they write the same bytes."""
+    with atomic_path(matches_path) as tmp, open_h5(tmp, "w") as fd:
+        write_h5(fd, prov)
+        for name, m in (matches.items() if isinstance(matches, Mapping) else matches):
+            write_query_matches(fd, name, m)
     return matches_path
 
 
