@@ -43,6 +43,7 @@ from .benchmark_records import (
 )
 from .benchmark_report import write_report
 from .benchmark_scenes import Capture, select_scenes
+from .distributed import ClusterConfig
 from .errors import DgclocError
 from .evaluation import pose_error
 from .geometry import Rigid3d, camera_center
@@ -156,6 +157,11 @@ def label_parts(label: str) -> tuple[str, str]:
     return base, detector or matchers.native_detector(base)
 
 
+def detector_suffix(detector: str) -> str:
+    """A detector's files beside SIFT's in a fold's run folder (``features-xfeat.h5``)."""
+    return "" if detector == "sift" else f"-{detector}"
+
+
 def run_fold(fold: Fold, out: Path, matcher_names: Sequence[str],
              solvers: Sequence[str], matcher_options: dict | None = None,
              progress: bool = True) -> list[RunRecord]:
@@ -170,7 +176,7 @@ def run_fold(fold: Fold, out: Path, matcher_names: Sequence[str],
     def inputs(detector: str) -> DetectorInputs:
         if detector not in stages:
             stage = prepare_stages(scene, out, detector, topk=topk, progress=progress,
-                                   suffix="" if detector == "sift" else f"-{detector}")
+                                   suffix=detector_suffix(detector))
             info = stage.smap.info(stage.map_path)
             stages[detector] = DetectorInputs(
                 stage, query_extract_time(scene, stage.features, detector),
@@ -299,13 +305,15 @@ def main(
     adapt_recipe: AdaptConfig | None = None,
     adapt_steps: Sequence[int] = (),
     scene_cache: Path | None = None,
+    cluster: ClusterConfig | None = None,
 ) -> Path:
     """Prepare and run the benchmark; write ``records.json``, the tables and the plots.
 
     ``adapt_minutes`` adds DGC-GNN adapted to each fold's map (``dgcloc adapt``) for each of
     these budgets, as the matchers ``dgcgnn+adapt<N>min`` (``adapt_steps``: budgets in steps,
     ``dgcgnn+adapt<N>steps``). The fold scenes (reference SfM, fold maps) live in
-    ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them."""
+    ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them.
+    With a ``cluster``, the (scene, fold, matcher) units run on it (:func:`run_sharded`)."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
     for name in matcher_names:  # unknown matchers, detectors and mismatches: refused now
         if "+" in name and name not in (matcher_options or {}):
@@ -328,20 +336,121 @@ def main(
     budgets = adapt_budgets(adapt_minutes, adapt_steps)
     output = Path(output)
     scene_cache = Path(scene_cache) if scene_cache is not None else output / "scenes"
+    captures = select_scenes(scene_names, split)
+    recipe = adapt_recipe or AdaptConfig()
+    if cluster is not None and cluster.distributed:
+        from .distributed import cluster_client
+
+        with cluster_client(cluster, console) as client:
+            records = run_sharded(client, captures, shared, output, scene_cache, folds,
+                                  matcher_names, solvers, matcher_options or {}, budgets, recipe,
+                                  progress, console)
+        save_records(output / "records.json", records)
+        return write_report(merge_folds(records), output, console=console)
     records: list[RunRecord] = []
-    for scene in select_scenes(scene_names, split):
+    for scene in captures:
         for index in range(folds):
             fold = prepare(scene, shared, scene_cache / scene.name, index, progress)
             if fold is None:
                 continue
-            n_q, n_db = len(fold.scene.queries), len(fold.scene.db_names)
-            console.print(f"[bold]{scene.name}[/] ({scene.split}) fold {index}: "
-                          f"{n_q} {'query' if n_q == 1 else 'queries'}, {n_db} db images, "
-                          f"depth {fold.depth:.3g}")
+            print_fold(console, fold)
             run_dir = output / "runs" / scene.name / f"fold{index}"
-            adapted = adapted_matchers(fold, run_dir, budgets,
-                                       adapt_recipe or AdaptConfig(), progress) if budgets else {}
+            adapted = adapted_matchers(fold, run_dir, budgets, recipe,
+                                       progress) if budgets else {}
             records += run_fold(fold, run_dir, [*matcher_names, *adapted], solvers,
                                 {**(matcher_options or {}), **adapted}, progress)
             save_records(output / "records.json", records)
     return write_report(merge_folds(records), output, console=console)
+
+
+def print_fold(console: Console, fold: Fold) -> None:
+    n_q, n_db = len(fold.scene.queries), len(fold.scene.db_names)
+    console.print(f"[bold]{fold.capture.name}[/] ({fold.capture.split}) fold {fold.index}: "
+                  f"{n_q} {'query' if n_q == 1 else 'queries'}, {n_db} db images, "
+                  f"depth {fold.depth:.3g}")
+
+
+def run_sharded(client, captures: Sequence[Capture], shared: Path, output: Path,
+                scene_cache: Path, folds: int, matcher_names: Sequence[str],
+                solvers: Sequence[str], matcher_options: dict, budgets: Sequence[dict],
+                recipe: AdaptConfig, progress: bool, console: Console) -> list[RunRecord]:
+    """The benchmark's units on a Dask cluster: each scene's reference model once, each fold
+    prepared once (its map model triangulated), each detector's features, map and retrieval
+    once per fold, the adaptations once per fold, then one task per (scene, fold, matcher
+    label), which waits for the files it reads, so no two tasks write the same file. The
+    workers share the output folder and the shared data (a shared file system beyond one
+    machine). Records come back in the serial run's order."""
+    from rich.progress import Progress
+
+    from .distributed import require_dask
+
+    dist = require_dask()
+    labels = [*matcher_names, *(adapted_label(b) for b in budgets)]
+    units = []  # (fold future, label futures) per (capture, fold), in serial order
+    for capture in captures:
+        cache = scene_cache / capture.name
+        # the reference model first: every fold's model is triangulated from it
+        reference = client.submit(_reference, capture, shared, cache, False, pure=False)
+        for index in range(folds):
+            run_dir = output / "runs" / capture.name / f"fold{index}"
+            where = (capture, shared, cache, index)
+            fold = client.submit(_fold_task, *where, reference, pure=False)
+            stages = {d: client.submit(_stages_task, *where, run_dir, d, fold, pure=False)
+                      for d in dict.fromkeys(label_parts(n)[1] for n in labels)}
+            adapted = client.submit(_adapt_task, *where, run_dir, budgets, recipe, fold,
+                                    pure=False) if budgets else None
+            runs = [client.submit(_label_task, *where, run_dir, label, solvers,
+                                  matcher_options.get(label, {}), stages[label_parts(label)[1]],
+                                  adapted, pure=False) for label in labels]
+            units.append((fold, runs))
+    every = [f for fold, runs in units for f in (fold, *runs)]
+    with Progress(disable=not progress) as bar:
+        task = bar.add_task("benchmark units", total=len(every))
+        for _ in dist.as_completed(every):
+            bar.advance(task)
+    records = []
+    for fold, runs in units:
+        if fold.result() is None:
+            continue
+        for run in runs:
+            records += run.result()
+    return records
+
+
+def _fold_task(capture: Capture, shared: Path, cache: Path, index: int,
+               reference: Path) -> bool | None:
+    """A fold prepared on a worker (its map model triangulated, cached); None: no queries."""
+    return None if prepare(capture, shared, cache, index, progress=False) is None else True
+
+
+def _stages_task(capture: Capture, shared: Path, cache: Path, index: int, run_dir: Path,
+                 detector: str, prepared: bool | None) -> None:
+    """One detector's features, map and retrieval of a fold, and its query extraction time."""
+    if prepared is None:
+        return
+    fold = prepare(capture, shared, cache, index, progress=False)
+    stage = prepare_stages(fold.scene, run_dir, detector,
+                           topk=min(layout.TOPK, len(fold.scene.db_names)), progress=False,
+                           suffix=detector_suffix(detector))
+    query_extract_time(fold.scene, stage.features, detector)
+
+
+def _adapt_task(capture: Capture, shared: Path, cache: Path, index: int, run_dir: Path,
+                budgets: Sequence[dict], recipe: AdaptConfig,
+                prepared: bool | None) -> dict[str, dict]:
+    """:func:`adapted_matchers` of a fold, on a worker."""
+    if prepared is None:
+        return {}
+    return adapted_matchers(prepare(capture, shared, cache, index, progress=False), run_dir,
+                            budgets, recipe, False)
+
+
+def _label_task(capture: Capture, shared: Path, cache: Path, index: int, run_dir: Path,
+                label: str, solvers: Sequence[str], options: dict, stages_ready,
+                adapted: dict[str, dict] | None) -> list[RunRecord]:
+    """One matcher label on one fold (its files prepared by the tasks it waited for)."""
+    fold = prepare(capture, shared, cache, index, progress=False)
+    if fold is None:
+        return []
+    options = {label: {**options, **(adapted or {}).get(label, {})}}
+    return run_fold(fold, run_dir, [label], solvers, options, progress=False)

@@ -28,6 +28,7 @@ from . import features as extract_stage
 from . import layout, matchers, scene_map
 from . import match as match_stage
 from . import pairs as pairs_stage
+from .distributed import ClusterConfig
 from .errors import DgclocError
 from .evaluation import check_gt_coverage, evaluate_poses
 from .geometry import Camera, Rigid3d
@@ -145,8 +146,10 @@ def run(
     title: str | None = None,
     progress: bool = True,
     console: Console | None = None,
+    cluster: ClusterConfig | None = None,
 ) -> RunOutputs:
-    """Run extract → map → pairs → match → localize (→ report) on a generic scene."""
+    """Run extract → map → pairs → match → localize (→ report) on a generic scene (the
+    queries on ``cluster``, when given)."""
     console = console or Console()
     holdout = list(holdout)
     gt_poses: dict[str, Rigid3d] = {}
@@ -174,7 +177,7 @@ def run(
             f"{plural(len(in_model), 'query is a database image', 'queries are database images')}"
             f" of the model (e.g. {in_model[0]}), so the map still holds their own points; use "
             "--holdout to localize model images honestly")
-    return run_scene(scene, workdir, conf, title, progress, console)
+    return run_scene(scene, workdir, conf, title, progress, console, cluster)
 
 
 @dataclass
@@ -268,12 +271,19 @@ def run_scene(
     title: str | None = None,
     progress: bool = True,
     console: Console | None = None,
+    cluster: ClusterConfig | None = None,
 ) -> RunOutputs:
     """Every stage of one run in ``workdir``, reusing a stage file only when its recorded
-    provenance is exactly what this run would make (not merely when it exists)."""
+    provenance is exactly what this run would make (not merely when it exists). With a
+    ``cluster``, the queries are matched and localized on it (:mod:`dgcloc.distributed`),
+    with the serial run's outputs."""
     conf = conf or RunConfig()
     console = console or Console()
     workdir = Path(workdir)
+    if cluster is not None and cluster.distributed:
+        from .distributed import require_dask
+
+        require_dask()  # without the extra: one line, before any work
     refuse_other_run(workdir, conf)
     timings: dict[str, float] = {}
     query_cams = scene.queries
@@ -292,21 +302,27 @@ def run_scene(
         t = time.perf_counter()
     matcher = matchers.create(conf.matcher, **options)
     matches_path = workdir / layout.matches(conf.matcher)
-    if not matches_fresh(stage, matcher, conf.topk, query_cams, matches_path):
-        match_stage.main(stage.features, stage.smap, stage.lists(conf.topk, query_cams),
-                         query_cams, matches_path, matcher, conf.topk, progress)
-    timings["match"] = time.perf_counter() - t
-
-    t = time.perf_counter()
     verify = conf.verify or replace(
         default_for(conf.matcher, match_stage.adapted_rule_applies(matcher, query_cams),
                     conf.detector),
         **conf.verify_changes)
-    results, inputs = localize_all(stage.features, stage.smap, matches_path, query_cams,
-                                   conf.pnp, progress, verify)
+    fresh = matches_fresh(stage, matcher, conf.topk, query_cams, matches_path)
+    last_stage = "localize"
+    if cluster is not None and cluster.distributed:
+        results, inputs = _on_cluster(cluster, stage, matcher, conf, query_cams, matches_path,
+                                      verify, fresh, progress, console, timings)
+        t, last_stage = time.perf_counter(), "write poses"
+    else:
+        if not fresh:
+            match_stage.main(stage.features, stage.smap, stage.lists(conf.topk, query_cams),
+                             query_cams, matches_path, matcher, conf.topk, progress)
+        timings["match"] = time.perf_counter() - t
+        t = time.perf_counter()
+        results, inputs = localize_all(stage.features, stage.smap, matches_path, query_cams,
+                                       conf.pnp, progress, verify)
     poses_path, log_path = write_pose_outputs(workdir / layout.POSES, results, conf.pnp,
                                               query_cams, inputs, verify)
-    timings["localize"] = time.perf_counter() - t
+    timings[last_stage] = time.perf_counter() - t
 
     title = title or f"dgcloc localize ({conf.matcher}, top-{conf.topk})"
     extra = run_facts(stage.smap, stage.map_path, results, conf)
@@ -327,6 +343,27 @@ def run_scene(
                   "timings": timings, "extra": extra, "notes": list(scene.notes)}
         write_text_atomic(report_path, json.dumps(record, indent=2))
     return RunOutputs(workdir, poses_path, log_path, report_path, results, timings)
+
+
+def _on_cluster(cluster: ClusterConfig, stage: StageFiles, matcher, conf: RunConfig,
+                queries: Mapping[str, Camera], matches_path: Path, verify: VerifyConfig,
+                fresh: bool, progress: bool, console: Console,
+                timings: dict[str, float]) -> tuple[list[PoseResult], dict[str, str]]:
+    """Match (unless the matches file is fresh) and localize every query on the cluster: the
+    serial run's matches file, poses and inputs. ``timings`` gets the cluster's start, the
+    shipping of the map and the matcher (``ship``), and the queries' (``match + localize``)."""
+    from .distributed import cluster_client, run_on_cluster
+
+    t = time.perf_counter()
+    with cluster_client(cluster, console) as client:
+        timings["cluster_start"] = time.perf_counter() - t
+        t = time.perf_counter()
+        out = run_on_cluster(client, stage.features, stage.smap, matcher,
+                             stage.lists(conf.topk, queries), queries, matches_path, conf.topk,
+                             conf.pnp, verify, reuse_matches=fresh, progress=progress,
+                             timings=timings)
+        timings["match + localize"] = time.perf_counter() - t - timings.get("ship", 0.0)
+    return out
 
 
 def refuse_other_run(workdir: Path, conf: RunConfig) -> None:
@@ -405,6 +442,7 @@ def run_benchmark_scene(
     detector: str | None = None,
     progress: bool = True,
     console: Console | None = None,
+    cluster: ClusterConfig | None = None,
 ) -> RunOutputs:
     """One dataset scene (:func:`dgcloc.datasets.prepare_scene`) under its protocol: the
     protocol's top-k and PnP preset, with the options the user gave on top, so the numbers
@@ -427,7 +465,7 @@ def run_benchmark_scene(
                       f"(the protocol's published numbers: {protocol.detector})"])
     return run_scene(scene, workdir, conf,
                      title=f"{scene.dataset} {scene.name} ({matcher}, {protocol.name})",
-                     progress=progress, console=console)
+                     progress=progress, console=console, cluster=cluster)
 
 
 def run_dataset(
@@ -445,6 +483,7 @@ def run_dataset(
     detector: str | None = None,
     progress: bool = True,
     console: Console | None = None,
+    cluster: ClusterConfig | None = None,
 ) -> list[RunOutputs]:
     """A benchmark scene of ``dataset`` (the one its name belongs to, when None), or
     ``scene='all'`` of them, each under :func:`run_benchmark_scene`. Outputs default to
@@ -479,7 +518,7 @@ def run_dataset(
         outputs.append(run_benchmark_scene(
             dataset_scene, out, matcher=matcher, matcher_options=matcher_options, topk=topk,
             pnp_overrides=pnp_overrides, verify=verify, detector=detector, progress=progress,
-            console=console))
+            console=console, cluster=cluster))
     return outputs
 
 

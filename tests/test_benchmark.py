@@ -219,3 +219,29 @@ def test_mislabelled_runs_are_refused_before_any_work(tmp_path):
                                       "--adapt-lr", "1"])
     assert result.exit_code == 1 and "give --adapt-minutes or --adapt-steps" in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_sharded_benchmark_gives_the_serial_records(tmp_path):
+    """`benchmark localization --workers 2`: the (scene, fold, matcher) units on a
+    LocalCluster, the scene's reference model and fold map built by one task, give the serial
+    run's records, timings apart, in its order."""
+    pytest.importorskip("distributed")
+    from dataclasses import asdict
+
+    from dgcloc.distributed import ClusterConfig
+
+    shared = shared_path("data", "train", "bundler_et").parents[2]
+    common = {"matcher_names": ["sift-nn", "dgcgnn"], "solvers": ["opencv"], "folds": 1,
+              "progress": False, "scene_cache": tmp_path / "scenes"}
+    benchmark.main(shared, tmp_path / "sharded", ["et"], cluster=ClusterConfig(workers=2),
+                   **common)
+    benchmark.main(shared, tmp_path / "serial", ["et"], **common)
+
+    def records(output):
+        return [(r.scene, r.matcher, r.solver,
+                 [{k: v for k, v in asdict(q).items() if k not in ("time_s", "extract_s")}
+                  for q in r.queries]) for r in load_records(output / "records.json")]
+
+    assert records(tmp_path / "sharded") == records(tmp_path / "serial")
+    assert [m for _, m, _, _ in records(tmp_path / "serial")] == ["sift-nn", "dgcgnn"]

@@ -74,3 +74,41 @@ def test_demo_localizes_most_images(tmp_path):
     assert report["extra"]["n_localized"] >= 8
     assert report["extra"]["median_center_error_relative"] < 0.05
     assert len(read_poses(outputs["sift-nn:poses"])) == report["extra"]["n_localized"]
+
+
+def _without_times(log: dict) -> dict:
+    """A pose log without its seconds (the machine's, not the run's)."""
+    return {**log, "queries": [{k: v for k, v in q.items() if k != "time_s"}
+                               for q in log["queries"]]}
+
+
+@pytest.mark.slow
+def test_whole_run_on_a_cluster_writes_the_serial_runs_files(tmp_path):
+    """`localize --workers 2`: the matches file, poses.txt and the pose log (seconds apart)
+    are the serial run's, matched on the cluster and, with the matches reused, localized
+    (DGC-GNN's identity on the cluster: tests/test_distributed.py)."""
+    matcher = "sift-nn"
+    pytest.importorskip("distributed")
+    from typer.testing import CliRunner
+
+    from dgcloc.cli import app
+
+    root = shared_path("data", "real", "maupertuis_colmap_kapture")
+    args = ["localize", "--images", root / "images", "--sfm", root / "reconstruction",
+            "--holdout", "01.jpg", "--holdout", "03.jpg", "--matcher", matcher, "--no-verify"]
+    serial, cluster = tmp_path / "serial", tmp_path / "cluster"
+    matches = f"matches-{matcher}.h5"
+    runner = CliRunner()
+    made = None
+    for work, extra in ((serial, []), (cluster, ["--workers", "2"]), (cluster, ["--workers", "2"])):
+        result = runner.invoke(app, [str(a) for a in [*args, "--workdir", work, *extra]])
+        assert result.exit_code == 0, result.output
+        assert (work / matches).read_bytes() == (serial / matches).read_bytes()
+        assert (work / "poses.txt").read_bytes() == (serial / "poses.txt").read_bytes()
+        assert _without_times(json.loads((work / "poses_log.json").read_text())) == \
+            _without_times(json.loads((serial / "poses_log.json").read_text()))
+        if work == cluster:  # the second cluster run localizes the matches it reuses
+            made = made or (cluster / matches).stat().st_mtime_ns
+            assert (cluster / matches).stat().st_mtime_ns == made
+    report = json.loads((cluster / "report.json").read_text())
+    assert {"cluster_start", "ship", "match + localize"} <= set(report["timings"])

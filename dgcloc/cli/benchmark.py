@@ -11,6 +11,7 @@ import typer
 from .. import layout
 from ..errors import DgclocError
 from ..model.config import MATCH_THRESHOLD
+from . import common
 from .common import Bf16, MatchThreshold, Weights, check_count, console
 
 app = typer.Typer(help="Benchmarks on real captures.", no_args_is_help=True)
@@ -130,6 +131,8 @@ def localization(
         float | None,
         typer.Option(help="Learning rate of those adaptations (default: dgcloc adapt's)."),
     ] = None,
+    workers: common.Workers = None,
+    scheduler: common.Scheduler = None,
 ):
     """Localize held-out photos of real captures against maps re-triangulated without them."""
     from .. import benchmark
@@ -144,5 +147,6 @@ def localization(
                         options, folds, console=console, adapt_minutes=adapt_minutes or (),
                         adapt_recipe=AdaptConfig(weights=weights, train=recipe(**(
                             {} if adapt_lr is None else {"lr": adapt_lr}))),
-                        adapt_steps=adapt_steps or ())
+                        adapt_steps=adapt_steps or (),
+                        cluster=common.cluster_config(workers, scheduler))
     console.print(f"benchmark: {md}")

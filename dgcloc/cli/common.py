@@ -51,6 +51,22 @@ MATCHER_FLAGS = {
 }
 
 
+Workers = Annotated[int | None, typer.Option(
+    help="Run the queries on a local Dask cluster of N worker processes (dgcloc\\[distributed], "
+         "docs/distributed.md); 1: in this process, as without it.")]
+Scheduler = Annotated[str | None, typer.Option(
+    help="Run them on the Dask cluster of this scheduler (tcp://host:8786) instead.")]
+
+
+def cluster_config(workers: int | None, scheduler: str | None):
+    """The cluster --workers / --scheduler name (checked now); None: this process."""
+    if workers is None and scheduler is None:
+        return None
+    from ..distributed import ClusterConfig
+
+    return ClusterConfig(workers=workers, scheduler=scheduler)
+
+
 def in_panel(option, panel: str):
     """``option`` (an ``Annotated[type, typer.Option(...)]``) shown under ``panel`` in --help."""
     kind, info = get_args(option)

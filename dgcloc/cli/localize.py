@@ -40,6 +40,7 @@ STAGE = "Stage mode: PnP on a matches file (--workdir, --matches)"
 MATCHING = "Matching (whole run and benchmark scene)"
 PNP = "PnP (every mode)"
 VERIFICATION = "Verification (every mode)"
+CLUSTER = "Scale-out (whole run and benchmark scene)"
 
 
 def _opt(kind, help_text: str, *flags: str, panel: str | None = None):
@@ -53,6 +54,8 @@ Bf16 = common.in_panel(common.Bf16, MATCHING)
 MaxQueryKeypoints = common.in_panel(common.MaxQueryKeypoints, MATCHING)
 MaxDbImages = common.in_panel(common.MaxDbImages, MATCHING)
 MatcherOption = common.in_panel(common.MatcherOption, MATCHING)
+Workers = common.in_panel(common.Workers, CLUSTER)
+Scheduler = common.in_panel(common.Scheduler, CLUSTER)
 
 
 Workdir = _opt(Path | None, "Folder for outputs; default place of every file (default with "
@@ -125,7 +128,8 @@ DATASET_MODE_OPTIONS = frozenset({
     "workdir", "dataset", "scene", "root", "route", "matcher", "topk", "weights", "merge",
     "match_threshold", "bf16", "max_query_keypoints", "max_db_images", "matcher_option",
     "solver", "method", "max_error_px", "iterations", "confidence", "seed", "verify",
-    "min_inliers", "min_coverage", "max_rival_ratio", "max_solver_apart", "detector"})
+    "min_inliers", "min_coverage", "max_rival_ratio", "max_solver_apart", "detector",
+    "workers", "scheduler"})
 # Whole run: everything but the stage-mode inputs and the benchmark's.
 WHOLE_RUN_OPTIONS = (frozenset(DATASET_MODE_OPTIONS | STAGE_MODE_OPTIONS | {
     "images", "sfm", "holdout", "pairs_path", "adapt", "adapt_minutes"})
@@ -175,6 +179,8 @@ def localize(
     adapt: Adapt = None,
     adapt_minutes: AdaptMinutes = None,
     detector: DetectorName = None,
+    workers: Workers = None,
+    scheduler: Scheduler = None,
 ):
     """Estimate query poses (PnP-RANSAC + LM). With --images and --sfm: the whole run.
 
@@ -234,7 +240,8 @@ def _benchmark_scene(ctx: typer.Context, thresholds: dict) -> None:
                            matcher=p["matcher"], matcher_options=options, topk=p["topk"],
                            pnp_overrides=_pnp_overrides(p),
                            verify=_rule(p, thresholds, adapted=_adapted(p["weights"])),
-                           detector=p["detector"], console=console):
+                           detector=p["detector"], console=console,
+                           cluster=common.cluster_config(p["workers"], p["scheduler"])):
         console.print(f"{localized(res.results)} → {res.poses}")
 
 
@@ -282,7 +289,8 @@ def _whole_run(ctx: typer.Context, thresholds: dict) -> None:
                      verify_changes={"enabled": p["verify"], **thresholds}, adapt=p["adapt"],
                      adapt_minutes=p["adapt_minutes"], detector=p["detector"])
     out = run(p["workdir"], p["images"], p["sfm"], p["queries"], p["holdout"] or [],
-              p["pairs_path"], p["gt"], conf, console=console)
+              p["pairs_path"], p["gt"], conf, console=console,
+              cluster=common.cluster_config(p["workers"], p["scheduler"]))
     console.print(f"{localized(out.results)} → {out.poses}")
     console.print(f"report: {out.report}")
 

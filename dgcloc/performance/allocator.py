@@ -16,7 +16,7 @@ import functools
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-_KEEP_BYTES = 1 << 30
+KEEP_BYTES = 1 << 30
 
 
 @functools.cache
@@ -33,5 +33,5 @@ def keep_freed_memory() -> bool:
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
-    ok = mallopt(_M_MMAP_THRESHOLD, _KEEP_BYTES) == 1
-    return bool(ok and mallopt(_M_TRIM_THRESHOLD, _KEEP_BYTES) == 1)
+    ok = mallopt(_M_MMAP_THRESHOLD, KEEP_BYTES) == 1
+    return bool(ok and mallopt(_M_TRIM_THRESHOLD, KEEP_BYTES) == 1)
