@@ -162,6 +162,21 @@ def detector_suffix(detector: str) -> str:
     return "" if detector == "sift" else f"-{detector}"
 
 
+def fold_topk(fold: Fold) -> int:
+    """The retrieval depth of a fold: top-10, or every db image of a smaller map."""
+    return min(layout.TOPK, len(fold.scene.db_names))
+
+
+def detector_inputs(fold: Fold, out: Path, detector: str, progress: bool) -> DetectorInputs:
+    """One detector's features, map and retrieval of a fold in ``out`` (each reused by its
+    provenance), its query extraction time and map sizes."""
+    stage = prepare_stages(fold.scene, out, detector, topk=fold_topk(fold), progress=progress,
+                           suffix=detector_suffix(detector))
+    info = stage.smap.info(stage.map_path)
+    return DetectorInputs(stage, query_extract_time(fold.scene, stage.features, detector),
+                          info["file_mb"], info["descriptor_map_mb"])
+
+
 def run_fold(fold: Fold, out: Path, matcher_names: Sequence[str],
              solvers: Sequence[str], matcher_options: dict | None = None,
              progress: bool = True) -> list[RunRecord]:
@@ -170,17 +185,12 @@ def run_fold(fold: Fold, out: Path, matcher_names: Sequence[str],
     retrieval; SIFT's files keep their names."""
     out = Path(out)
     scene = fold.scene
-    topk = min(layout.TOPK, len(scene.db_names))
+    topk = fold_topk(fold)
     stages: dict[str, DetectorInputs] = {}
 
     def inputs(detector: str) -> DetectorInputs:
         if detector not in stages:
-            stage = prepare_stages(scene, out, detector, topk=topk, progress=progress,
-                                   suffix=detector_suffix(detector))
-            info = stage.smap.info(stage.map_path)
-            stages[detector] = DetectorInputs(
-                stage, query_extract_time(scene, stage.features, detector),
-                info["file_mb"], info["descriptor_map_mb"])
+            stages[detector] = detector_inputs(fold, out, detector, progress)
         return stages[detector]
 
     records = []
@@ -195,7 +205,7 @@ def run_fold(fold: Fold, out: Path, matcher_names: Sequence[str],
         timing = out / f"matches-{name}.time.json"
         if not matches_fresh(stage.files, matcher, topk, scene.queries, matches_path) \
                 or not timing.exists():
-            warm_up = out / f"matches-{name}-warmup.h5"  # weights loaded, kernels fold
+            warm_up = out / f"matches-{name}-warmup.h5"  # weights loaded, kernels prepared
             first = dict(list(scene.queries.items())[:1])
             match_stage.main(feature_path, smap, lists, first, warm_up, matcher, topk,
                              progress=False)
@@ -311,7 +321,7 @@ def main(
 
     ``adapt_minutes`` adds DGC-GNN adapted to each fold's map (``dgcloc adapt``) for each of
     these budgets, as the matchers ``dgcgnn+adapt<N>min`` (``adapt_steps``: budgets in steps,
-    ``dgcgnn+adapt<N>steps``). The fold scenes (reference SfM, fold maps) live in
+    ``dgcgnn+adapt<N>steps``). The prepared folds (reference SfM, fold maps) live in
     ``scene_cache`` (default ``output/scenes``), so runs with other outputs can share them.
     With a ``cluster``, the (scene, fold, matcher) units run on it (:func:`run_sharded`)."""
     check_number("--folds", folds, Bounds(low=1, high=QUERY_EVERY, integer=True))
@@ -348,13 +358,13 @@ def main(
         save_records(output / "records.json", records)
         return write_report(merge_folds(records), output, console=console)
     records: list[RunRecord] = []
-    for scene in captures:
+    for capture in captures:
         for index in range(folds):
-            fold = prepare(scene, shared, scene_cache / scene.name, index, progress)
+            fold = prepare(capture, shared, scene_cache / capture.name, index, progress)
             if fold is None:
                 continue
             print_fold(console, fold)
-            run_dir = output / "runs" / scene.name / f"fold{index}"
+            run_dir = output / "runs" / capture.name / f"fold{index}"
             adapted = adapted_matchers(fold, run_dir, budgets, recipe,
                                        progress) if budgets else {}
             records += run_fold(fold, run_dir, [*matcher_names, *adapted], solvers,
@@ -364,6 +374,7 @@ def main(
 
 
 def print_fold(console: Console, fold: Fold) -> None:
+    """The line that opens a fold's runs: its queries, db images and depth."""
     n_q, n_db = len(fold.scene.queries), len(fold.scene.db_names)
     console.print(f"[bold]{fold.capture.name}[/] ({fold.capture.split}) fold {fold.index}: "
                   f"{n_q} {'query' if n_q == 1 else 'queries'}, {n_db} db images, "
@@ -426,13 +437,9 @@ def _fold_task(capture: Capture, shared: Path, cache: Path, index: int,
 def _stages_task(capture: Capture, shared: Path, cache: Path, index: int, run_dir: Path,
                  detector: str, prepared: bool | None) -> None:
     """One detector's features, map and retrieval of a fold, and its query extraction time."""
-    if prepared is None:
-        return
-    fold = prepare(capture, shared, cache, index, progress=False)
-    stage = prepare_stages(fold.scene, run_dir, detector,
-                           topk=min(layout.TOPK, len(fold.scene.db_names)), progress=False,
-                           suffix=detector_suffix(detector))
-    query_extract_time(fold.scene, stage.features, detector)
+    if prepared is not None:
+        detector_inputs(prepare(capture, shared, cache, index, progress=False), run_dir,
+                        detector, progress=False)
 
 
 def _adapt_task(capture: Capture, shared: Path, cache: Path, index: int, run_dir: Path,
